@@ -1,0 +1,233 @@
+"""The shared driver of the offline CLIs (experiments.onail, experiments.valuedice, experiments.bc).
+
+It loads the demonstrations, builds `nail_jax.make_program`, compiles the vmapped init and chunk
+functions ahead of time (so compile time is reported apart), runs chunk by chunk with a progress bar,
+and writes config.json, metrics.csv, curve.png, summary.json and policy.msgpack atomically.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import io
+import json
+import os
+import shlex
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import nail_jax as nj
+from nail_jax import io as nio
+from nail_jax.errors import NailError
+from nail_jax.stats import mean_ci95, normalized_score
+
+PAPER = {
+    "onail": dict(iterations=100, eval_every=1),
+    "valuedice": dict(iterations=200_000, eval_every=2_000),  # 6 steps each: 1.2M steps, eval every 12k
+    "bc": dict(iterations=200, eval_every=10),  # validation blocks of 500 steps: up to 100k steps
+}
+
+
+def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=f"python -m experiments.{algorithm}", description=doc,
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    d = PAPER[algorithm]
+    p.add_argument("--env", required=True,
+                   help=f"environment name ({', '.join(nj.envs.ENV_NAMES)}) whose bundled demonstrations to use, "
+                        "or a path to a dataset .npz (nail_jax, O-NAIL or ValueDice format)")
+    p.add_argument("--num-seeds", type=int, default=10, help="seeds trained in one vmapped call")
+    p.add_argument("--num-demos", type=int, default=None, help="expert trajectories to use (default: all)")
+    p.add_argument("--iterations", type=int, default=d["iterations"],
+                   help="outer iterations" + (" (validation blocks of --actor-steps BC steps)" if algorithm == "bc"
+                                             else " (each: --critic-steps then --actor-steps)"))
+    if algorithm != "bc":
+        p.add_argument("--critic-steps", type=int, default=None, help="N_Q critic steps per iteration (paper default)")
+    p.add_argument("--actor-steps", type=int, default=None,
+                   help="N_pi actor steps per iteration (paper default)" if algorithm != "bc"
+                   else "BC steps between validation checks (500)")
+    p.add_argument("--eval-every", type=int, default=d["eval_every"], help="iterations between evaluations")
+    p.add_argument("--eval-episodes", type=int, default=10, help="rollouts per evaluation (stochastic and deterministic)")
+    p.add_argument("--episode-length", type=int, default=None, help="steps per evaluation rollout (default: the env's, 1000 for Brax)")
+    p.add_argument("--backend", default="mjx", help="Brax physics backend for evaluation")
+    p.add_argument("--eval-env", default=None, help="environment to evaluate in, when a dataset file records none")
+    p.add_argument("--batch-size", type=int, default=256, help="minibatch size")
+    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256], help="hidden layer widths of all networks")
+    if algorithm != "bc":
+        p.add_argument("--actor-lr", type=float, default=None, help="policy learning rate (paper default)")
+        p.add_argument("--critic-lr", type=float, default=None, help="critic learning rate (paper default)")
+        p.add_argument("--gradient-penalty", type=float, default=0.0, help="critic gradient-penalty weight")
+        p.add_argument("--bc-max-steps", type=int, default=100_000, help="max BC warm-start steps (early stopping)")
+    else:
+        p.add_argument("--lr", type=float, default=1e-4, help="BC learning rate")
+        p.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay")
+    p.add_argument("--bc-patience", type=int, default=20, help="validation checks without improvement before BC stops")
+    p.add_argument("--gamma", type=float, default=0.99, help="discount")
+    p.add_argument("--init-states", choices=["all", "first"], default="all",
+                   help="s0 of the critic: all expert states (O-NAIL) or the first state of each trajectory")
+    p.add_argument("--seed", type=int, default=0, help="base seed: selects demos and derives the per-seed keys")
+    p.add_argument("--output-dir", default=None, help="run folder (default runs/<algorithm>-<env>)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing run in --output-dir")
+    return p
+
+
+def resolve_dataset(args) -> tuple[nj.Dataset, str]:
+    if os.path.sep in args.env or args.env.endswith(".npz"):
+        ds = nj.data.load(args.env)
+        env_name = args.eval_env or ds.metadata.get("env")
+        if env_name is None:
+            raise NailError(f"dataset {args.env!r} records no environment (metadata 'env'). Fix: pass --eval-env=NAME.")
+        return ds, env_name
+    if args.env not in nj.envs.ENV_NAMES:
+        raise nj.ConfigError(f"env: expected one of {list(nj.envs.ENV_NAMES)} or a dataset path, found {args.env!r}. "
+                             "Fix: check the spelling, or pass --env=/path/to/dataset.npz")
+    return nj.load_demos(args.env), args.env
+
+
+def make_config(algorithm: str, args, ds: nj.Dataset) -> nj.TrainConfig:
+    hidden = tuple(args.hidden)
+    bc_kwargs = dict(hidden=hidden, batch_size=args.batch_size, patience=args.bc_patience)
+    if algorithm == "bc":
+        bc_kwargs.update(lr=args.lr, weight_decay=args.weight_decay,
+                         eval_interval_steps=args.actor_steps or 500)
+        bc_kwargs["max_steps"] = args.iterations * bc_kwargs["eval_interval_steps"]
+        algo = None
+    else:
+        bc_kwargs["max_steps"] = args.bc_max_steps
+        overrides = dict(hidden=hidden, batch_size=args.batch_size, gamma=args.gamma,
+                         gradient_penalty_weight=args.gradient_penalty)
+        for flag, field in (("critic_steps", "critic_steps"), ("actor_steps", "actor_steps"),
+                            ("actor_lr", "actor_lr"), ("critic_lr", "critic_lr")):
+            if getattr(args, flag) is not None:
+                overrides[field] = getattr(args, flag)
+        algo = nj.offline.common.make_config(nj.offline.ALGORITHMS[algorithm][0], overrides)
+    bc_cfg = nj.offline.common.make_config(nj.BCConfig, bc_kwargs)
+    episode_length = args.episode_length or ds.metadata.get("episode_length") or nj.envs.default_episode_length(
+        ds.metadata.get("env", ""))
+    return nj.TrainConfig(algorithm=algorithm, algo=algo, bc=bc_cfg, iterations=args.iterations,
+                          eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+                          episode_length=int(episode_length), init_states=args.init_states, split_seed=args.seed)
+
+
+def prepare_output_dir(path: str, overwrite: bool) -> None:
+    if os.path.exists(os.path.join(path, "summary.json")) or os.path.exists(os.path.join(path, "config.json")):
+        if not overwrite:
+            raise NailError(f"output dir {path!r} already holds a run (config.json/summary.json). "
+                            "Fix: pass --overwrite to replace it, or choose another --output-dir.")
+    os.makedirs(path, exist_ok=True)
+
+
+def device_name() -> str:
+    d = jax.devices()[0]
+    return "CPU" if d.platform == "cpu" else f"{d.platform.upper()} {getattr(d, 'device_kind', '')}".strip()
+
+
+def run(algorithm: str, doc: str, argv=None) -> int:
+    args = build_parser(algorithm, doc).parse_args(argv)
+    try:
+        return _run(algorithm, args, argv)
+    except NailError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def _run(algorithm: str, args, argv) -> int:
+    from tqdm import tqdm
+
+    ds_all, env_name = resolve_dataset(args)
+    env = nj.envs.make_env(env_name, args.backend)
+    nj.data.validate(ds_all, env.observation_size, env.action_size, name=args.env)
+    if args.num_seeds < 1:
+        raise nj.ConfigError(f"num_seeds: expected a positive integer, found {args.num_seeds}. Fix: pass --num-seeds >= 1")
+    ds = ds_all if args.num_demos is None else nj.data.select_trajectories(ds_all, args.num_demos, args.seed)
+    config = make_config(algorithm, args, ds)
+    out = args.output_dir or os.path.join("runs", f"{algorithm}-{env_name}")
+    prepare_output_dir(out, args.overwrite)
+
+    program = nj.make_program(config, ds, env)
+    keys = jax.random.split(jax.random.key(args.seed), args.num_seeds)
+    device = device_name()
+    command = "python -m experiments." + algorithm + " " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
+    nio.atomic_write_json(os.path.join(out, "config.json"), {
+        "algorithm": algorithm, "env": env_name, "dataset": args.env, "num_seeds": args.num_seeds,
+        "num_demos": ds.num_trajectories, "seed": args.seed, "backend": args.backend, "device": device,
+        "command": command, "train_config": dataclasses.asdict(config)})
+    print(f"{algorithm} on {env_name}: {ds.num_trajectories} demos, {len(ds)} transitions, "
+          f"{args.num_seeds} seeds, device {device}")
+
+    init_fn = jax.jit(jax.vmap(program.init, in_axes=(0, None)))
+    chunk_fn = jax.jit(jax.vmap(program.chunk, in_axes=(0, None)), donate_argnums=0)
+    t0 = time.perf_counter()
+    init_c = init_fn.lower(keys, program.data).compile()
+    carry_shape = jax.eval_shape(init_fn, keys, program.data)[0]
+    chunk_c = chunk_fn.lower(carry_shape, program.data).compile()
+    compile_s = time.perf_counter() - t0
+    print(f"compiled in {compile_s:.1f} s")
+
+    t0 = time.perf_counter()
+    carry, m0 = init_c(keys, program.data)
+    history = [jax.device_get(m0)]
+    with tqdm(total=program.num_chunks, desc=algorithm, unit="eval", dynamic_ncols=True) as bar:
+        for _ in range(program.num_chunks):
+            carry, m = chunk_c(carry, program.data)
+            m = jax.device_get(m)  # the only host transfer: one small record per evaluation
+            history.append(m)
+            bar.set_postfix(ret=f"{np.nanmean(m.stochastic_return):.1f}")
+            bar.update()
+    jax.block_until_ready(carry)
+    wall_s = time.perf_counter() - t0
+
+    metrics = jax.tree.map(lambda *xs: np.stack(xs, axis=1), *history)  # [seeds, evals]
+    write_outputs(out, algorithm, env_name, args, ds, program, carry, metrics, wall_s, compile_s, device)
+    return 0
+
+
+def write_outputs(out, algorithm, env_name, args, ds, program, carry, metrics, wall_s, compile_s, device):
+    expert = ds.metadata.get("expert_return_mean")
+    random_ = ds.metadata.get("random_return")
+    rows = io.StringIO()
+    w = csv.writer(rows)
+    fields = ["algorithm", "env", "seed", "eval_index", "gradient_steps", "return_stochastic",
+              "return_deterministic", "normalized_score", "critic_loss", "actor_loss", "bc_val_nll"]
+    w.writerow(fields)
+    S, E = metrics.stochastic_return.shape
+    for s in range(S):
+        for e in range(E):
+            r = metrics.stochastic_return[s, e]
+            w.writerow([algorithm, env_name, s, e, int(metrics.gradient_steps[s, e]), f"{r:.6g}",
+                        f"{metrics.deterministic_return[s, e]:.6g}",
+                        f"{float(normalized_score(r, expert, random_)):.6g}", f"{metrics.critic_loss[s, e]:.6g}",
+                        f"{metrics.actor_loss[s, e]:.6g}", f"{metrics.bc_val_nll[s, e]:.6g}"])
+    nio.atomic_write_text(os.path.join(out, "metrics.csv"), rows.getvalue())
+
+    final = metrics.stochastic_return[:, -1]
+    final_mean, final_ci = mean_ci95(final)
+    bc_returns = metrics.stochastic_return[:, 0] if algorithm != "bc" else None
+    steps = metrics.gradient_steps.mean(0)
+    png = nj.plotting.learning_curve_png(steps, metrics.stochastic_return, algorithm,
+                                         f"{algorithm} on {env_name} ({ds.num_trajectories} demos)", bc_returns, expert)
+    nio.atomic_write_bytes(os.path.join(out, "curve.png"), png)
+
+    alg = program.algorithm
+    nio.save_policy(os.path.join(out, "policy.msgpack"), program.policy_params(carry), program.normalizer,
+                    alg.policy.act_dim, alg.policy.hidden, {"num_seeds": int(S), "env": env_name})
+    norm = normalized_score(final, expert, random_)
+    summary = {
+        "algorithm": algorithm, "env": env_name, "num_seeds": int(S), "num_demos": ds.num_trajectories,
+        "per_seed_final_return": final.tolist(),
+        "per_seed_final_return_deterministic": metrics.deterministic_return[:, -1].tolist(),
+        "final_return_mean": final_mean, "final_return_ci95": final_ci,
+        "expert_return": expert, "random_return": random_,
+        "normalized_score": mean_ci95(norm)[0], "normalized_score_ci95": mean_ci95(norm)[1],
+        "bc_return_mean": None if bc_returns is None else mean_ci95(bc_returns)[0],
+        "gradient_steps": int(metrics.gradient_steps[:, -1].max()),
+        "wall_time_s": wall_s, "compile_time_s": compile_s, "device": device,
+        "seed_updates_per_s": float(metrics.gradient_steps[:, -1].sum() / wall_s),
+    }
+    nio.atomic_write_json(os.path.join(out, "summary.json"), summary)
+    print(f"final return {final_mean:.2f} +- {final_ci:.2f} (95% CI over {S} seeds); normalised score "
+          f"{summary['normalized_score']:.3f}; run {wall_s:.1f} s + compile {compile_s:.1f} s on {device}")
+    print(f"wrote {out}/{{config.json, metrics.csv, curve.png, summary.json, policy.msgpack}}")

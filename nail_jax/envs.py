@@ -1,0 +1,134 @@
+"""Environments with Brax's functional interface, and batched on-device evaluation rollouts.
+
+An environment here is anything with `reset(key) -> state`, `step(state, action) -> state`,
+`observation_size` and `action_size`, where `state.obs`, `state.reward` and `state.done` are arrays:
+Brax's `Env` (MJX backend by default), or the cheap pure-JAX `PointMass` used for tests and as the
+bundled quick-start task.
+"""
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from nail_jax.errors import ConfigError, describe
+
+Array = jax.Array
+BRAX_ENVS = ("ant", "hopper", "walker2d", "halfcheetah")
+BRAX_BACKENDS = ("mjx", "generalized", "positional", "spring")
+ENV_NAMES = BRAX_ENVS + ("pointmass",)
+
+
+@struct.dataclass
+class PointMassState:
+    obs: Array
+    reward: Array
+    done: Array
+    pos: Array
+    vel: Array
+
+
+class PointMass:
+    """A damped 2-D point mass pushed towards the origin: obs = (pos, vel) in R^4, action in [-1, 1]^2.
+
+    reward = -|pos| - 0.05 |a|^2; no early termination. Pure JAX, so it jit-compiles in well under a second
+    on a CPU; `expert_action` is a PD controller that solves it.
+    """
+
+    observation_size = 4
+    action_size = 2
+    dt = 0.1
+
+    def reset(self, key: Array) -> PointMassState:
+        pos = jax.random.uniform(key, (2,), minval=-1.0, maxval=1.0)
+        vel = jnp.zeros(2)
+        return PointMassState(jnp.concatenate([pos, vel]), jnp.zeros(()), jnp.zeros(()), pos, vel)
+
+    def step(self, state: PointMassState, action: Array) -> PointMassState:
+        a = jnp.clip(action, -1.0, 1.0)
+        vel = 0.9 * state.vel + self.dt * 2.0 * a
+        pos = state.pos + self.dt * vel
+        reward = -jnp.linalg.norm(pos) - 0.05 * jnp.sum(a**2)
+        return PointMassState(jnp.concatenate([pos, vel]), reward, jnp.zeros(()), pos, vel)
+
+    @staticmethod
+    def expert_action(obs: Array) -> Array:
+        pos, vel = obs[..., :2], obs[..., 2:]
+        return jnp.clip(-2.0 * pos - 1.2 * vel, -1.0, 1.0)
+
+
+DEFAULT_EPISODE_LENGTH = {"pointmass": 100}
+
+
+def default_episode_length(name: str) -> int:
+    return DEFAULT_EPISODE_LENGTH.get(name, 1000)
+
+
+def make_env(name: str, backend: str = "mjx"):
+    """The environment `name` (one of ENV_NAMES); Brax ones on `backend` (MJX by default)."""
+    if name == "pointmass":
+        return PointMass()
+    if name not in BRAX_ENVS:
+        raise ConfigError(describe("env", f"one of {list(ENV_NAMES)} or a dataset path", repr(name),
+                                   "check the spelling, or pass --env=/path/to/dataset.npz"))
+    if backend not in BRAX_BACKENDS:
+        raise ConfigError(describe("backend", f"one of {list(BRAX_BACKENDS)}", repr(backend), "use --backend=mjx"))
+    from brax import envs as brax_envs  # imported lazily: Brax takes seconds to import
+
+    return brax_envs.get_environment(name, backend=backend)
+
+
+class EvalResult(NamedTuple):
+    stochastic_return: Array  # [] mean over episodes
+    deterministic_return: Array  # []
+    stochastic_returns: Array  # [E]
+    deterministic_returns: Array  # [E]
+
+
+def rollout_returns(env, act: Callable[[Array, Array], Array], key: Array, num_episodes: int,
+                    episode_length: int) -> Array:
+    """Undiscounted returns [num_episodes] of `act(obs, key) -> action`, vmapped over episodes and
+    scanned over steps; rewards after the first `done` are masked (Brax keeps stepping the physics)."""
+
+    def episode(key):
+        k_reset, k_act = jax.random.split(key)
+        state = env.reset(k_reset)
+
+        def body(carry, k):
+            state, alive, ret = carry
+            nxt = env.step(state, act(state.obs, k))
+            ret = ret + alive * nxt.reward
+            alive = alive * (1.0 - nxt.done)
+            return (nxt, alive, ret), None
+
+        keys = jax.random.split(k_act, episode_length)
+        (_, _, ret), _ = jax.lax.scan(body, (state, jnp.ones(()), jnp.zeros(())), keys)
+        return ret
+
+    return jax.vmap(episode)(jax.random.split(key, num_episodes))
+
+
+def evaluate(env, policy_apply: Callable, policy_params, normalizer, key: Array, num_episodes: int = 10,
+             episode_length: int = 1000) -> EvalResult:
+    """The paper's protocol: mean return of `num_episodes` rollouts of the stochastic policy, and of the
+    deterministic one (tanh of the mean), both through the training observation normalisation.
+
+    `policy_apply(params, obs) -> (mean, log_std)`; `normalizer` has `.mean` and `.std`.
+    """
+    from nail_jax import distributions
+
+    def dist(obs):
+        return policy_apply(policy_params, (obs - normalizer.mean) / normalizer.std)
+
+    def stochastic(obs, k):
+        return distributions.sample(k, *dist(obs))[0]
+
+    def deterministic(obs, k):
+        return distributions.mode(dist(obs)[0])
+
+    k1, k2 = jax.random.split(key)
+    r_s = rollout_returns(env, stochastic, k1, num_episodes, episode_length)
+    r_d = rollout_returns(env, deterministic, k2, num_episodes, episode_length)
+    return EvalResult(r_s.mean(), r_d.mean(), r_s, r_d)

@@ -1,0 +1,102 @@
+"""Behavioural cloning: maximum likelihood of expert actions, with early stopping that really restores
+the best parameters (O-NAIL's reference restore was a no-op)."""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from nail_jax import distributions, losses, networks
+from nail_jax.offline.common import Algorithm, Batch, OfflineState, Phase, hidden_tuple, init_networks, policy_gradient_step
+
+
+@dataclasses.dataclass(frozen=True)
+class BCConfig:
+    """BC hyperparameters; defaults are O-NAIL's warm start (Adam 1e-4, batch 256, 10% validation)."""
+
+    hidden: tuple = (256, 256)
+    batch_size: int = 256
+    lr: float = 1e-4
+    weight_decay: float = 0.0  # AdamW decoupled decay; > 0 is the strong offline baseline of arXiv 2202.02468
+    max_steps: int = 100_000
+    eval_interval_steps: int = 500  # validation NLL is measured every this many steps
+    patience: int = 20  # validation checks without improvement before stopping
+    val_fraction: float = 0.1
+
+
+def make_optimizer(config: BCConfig) -> optax.GradientTransformation:
+    if config.weight_decay > 0:
+        return optax.adamw(config.lr, weight_decay=config.weight_decay)
+    return optax.adam(config.lr)
+
+
+def nll(policy: networks.TanhGaussianPolicy, params, obs, action) -> jax.Array:
+    """Mean negative log-likelihood -E[log pi(a|s)] of actions [B, A] at states [B, S]."""
+    return losses.bc_nll_loss(distributions.log_prob(action, *policy.apply(params, obs)))
+
+
+def make_algorithm(config: BCConfig, obs_dim: int, act_dim: int) -> Algorithm:
+    policy = networks.TanhGaussianPolicy(act_dim, hidden_tuple(config.hidden))
+    opt = make_optimizer(config)
+
+    def init(key, policy_params=None) -> OfflineState:
+        return init_networks(policy, None, opt, None, obs_dim, act_dim, key, policy_params)
+
+    step = policy_gradient_step(opt, lambda p, s, b, k: nll(policy, p, b.obs, b.action))
+    return Algorithm("bc", config, init, (Phase("bc", 1, step),), lambda s: s, policy, None)
+
+
+@struct.dataclass
+class EarlyStoppingState:
+    """BC training with early stopping as a pytree, so many seeds stop independently under vmap."""
+
+    train: OfflineState
+    best_params: Any
+    best_val_nll: jax.Array
+    checks_since_best: jax.Array
+    stopped: jax.Array
+    steps_taken: jax.Array
+
+
+def init_early_stopping(train: OfflineState) -> EarlyStoppingState:
+    return EarlyStoppingState(train, train.policy_params, jnp.asarray(jnp.inf), jnp.zeros((), jnp.int32),
+                              jnp.zeros((), bool), jnp.zeros((), jnp.int32))
+
+
+def make_block(alg: Algorithm, sample_batch, val_obs, val_action):
+    """One validation block: `eval_interval_steps` BC steps (skipped once stopped), then a validation
+    check that keeps the best parameters. `sample_batch(key) -> Batch` samples on device."""
+    config: BCConfig = alg.config
+    step = alg.phases[0].step
+
+    def block(es: EarlyStoppingState, key) -> tuple[EarlyStoppingState, jax.Array]:
+        def body(train, k):
+            k_b, k_s = jax.random.split(k)
+            new, _ = step(train, sample_batch(k_b), k_s)
+            return new, None
+
+        trained, _ = jax.lax.scan(body, es.train, jax.random.split(key, config.eval_interval_steps))
+        # A stopped seed keeps its state; the select costs one pass over the parameters.
+        train = jax.tree.map(lambda new, old: jnp.where(es.stopped, old, new), trained, es.train)
+        val = nll(alg.policy, train.policy_params, val_obs, val_action)
+        improved = (val < es.best_val_nll) & ~es.stopped
+        best = jax.tree.map(lambda new, old: jnp.where(improved, new, old), train.policy_params, es.best_params)
+        since = jnp.where(improved, 0, es.checks_since_best + jnp.where(es.stopped, 0, 1))
+        return EarlyStoppingState(
+            train=train,
+            best_params=best,
+            best_val_nll=jnp.where(improved, val, es.best_val_nll),
+            checks_since_best=since,
+            stopped=es.stopped | (since >= config.patience),
+            steps_taken=es.steps_taken + jnp.where(es.stopped, 0, config.eval_interval_steps),
+        ), val
+
+    return block
+
+
+def num_blocks(config: BCConfig) -> int:
+    return max(1, config.max_steps // config.eval_interval_steps)

@@ -1,0 +1,211 @@
+"""Pieces shared by the offline algorithms: the batch and state pytrees, networks, device-side sampling,
+and the Donsker-Varadhan critic step that serves both ONAIL (against a frozen pi~) and ValueDice."""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple, Sequence
+
+import chex
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from nail_jax import distributions, losses, networks
+from nail_jax.errors import ConfigError, describe
+
+Array = jax.Array
+Metrics = dict
+
+
+class Batch(NamedTuple):
+    """One minibatch of expert transitions. Every field [B, d] (terminated [B])."""
+
+    obs: Array
+    action: Array
+    next_obs: Array
+    init_obs: Array  # states s0 of the (1 - gamma) E[Q(s0, a0)] term
+    terminated: Array | None = None  # optional; a terminated transition has no continuation value
+
+
+@struct.dataclass
+class OfflineState:
+    """Pytree training state of every offline algorithm. Fields an algorithm does not use are None.
+
+    `step` counts gradient steps; the algorithm's phase schedule (critic / actor, pi~ refresh) is a pure
+    function of it, so an outside loop needs to know nothing about the algorithm.
+    """
+
+    step: Array
+    policy_params: Any
+    policy_opt_state: Any
+    critic_params: Any = None
+    critic_opt_state: Any = None
+    pi_tilde_params: Any = None  # the frozen reference policy pi~ (ONAIL)
+
+
+class Phase(NamedTuple):
+    name: str
+    num_steps: int
+    step: Callable[[OfflineState, Batch, Array], tuple[OfflineState, Metrics]]
+
+
+class Algorithm(NamedTuple):
+    """What an offline algorithm is: an init, the phases of one iteration, and a hook run after each
+    iteration (ONAIL's pi~ <- pi). Built by each algorithm's `make_algorithm(config, obs_dim, act_dim)`."""
+
+    name: str
+    config: Any
+    init: Callable[..., OfflineState]
+    phases: tuple[Phase, ...]
+    end_of_iteration: Callable[[OfflineState], OfflineState]
+    policy: networks.TanhGaussianPolicy
+    critic: networks.QCritic | None
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return sum(p.num_steps for p in self.phases)
+
+    def policy_apply(self, params, obs: Array) -> tuple[Array, Array]:
+        """(mean, log_std) of pi(.|obs) for parameters `params`; obs [..., S]."""
+        return self.policy.apply(params, obs)
+
+    def act(self, params, obs: Array, key: Array, deterministic: bool = False) -> Array:
+        """An action in [-1, 1]^A for (normalised) observations obs [..., S]."""
+        mean, log_std = self.policy.apply(params, obs)
+        if deterministic:
+            return distributions.mode(mean)
+        return distributions.sample(key, mean, log_std)[0]
+
+
+def check_config(config) -> None:
+    """Reject hyperparameters that cannot be right, naming the field and the fix."""
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        if f.name.endswith("_lr") or f.name == "lr":
+            if not (isinstance(v, (int, float)) and v > 0):
+                raise ConfigError(describe(f.name, "a positive learning rate", v, f"pass e.g. {f.name}=1e-4"))
+        if f.name.endswith("_steps") or f.name in ("batch_size",):
+            if not (isinstance(v, int) and v >= 1):
+                raise ConfigError(describe(f.name, "a positive integer", v, f"pass {f.name} >= 1"))
+        if f.name == "gamma" and not (0.0 <= v < 1.0):
+            raise ConfigError(describe("gamma", "a discount in [0, 1)", v, "pass e.g. gamma=0.99"))
+        if f.name == "hidden" and not (len(v) >= 1 and all(isinstance(h, int) and h > 0 for h in v)):
+            raise ConfigError(describe("hidden", "a tuple of positive layer widths", v, "pass e.g. (256, 256)"))
+        if f.name.endswith("_weight") and v < 0:
+            raise ConfigError(describe(f.name, "a non-negative weight", v, f"pass {f.name}=0 to disable"))
+
+
+def make_config(config_cls, overrides: dict):
+    """config_cls(**overrides), with unknown keys reported by name."""
+    names = {f.name for f in dataclasses.fields(config_cls)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise ConfigError(describe("hyperparameters", f"names among {sorted(names)}", unknown, "check the spelling"))
+    cfg = config_cls(**overrides)
+    check_config(cfg)
+    return cfg
+
+
+def dummy_inputs(obs_dim: int, act_dim: int) -> tuple[Array, Array]:
+    return jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
+
+
+def sample_actions(policy: networks.TanhGaussianPolicy, params, obs: Array, key: Array):
+    """Reparameterised (action, pre_tanh, log_prob, mean, log_std) of pi_params at obs [B, S]."""
+    mean, log_std = policy.apply(params, obs)
+    a, u, logp = distributions.sample(key, mean, log_std)
+    return a, u, logp, mean, log_std
+
+
+def dv_terms(policy, critic, critic_params, policy_params, batch: Batch, key: Array):
+    """Q(s,a), Q(s',a'), Q(s0,a0) with a' ~ pi(.|s'), a0 ~ pi(.|s0) for the parameters given.
+
+    ONAIL passes pi~ as `policy_params` and differentiates in the critic; ValueDice passes the current
+    policy and differentiates in both. Returns (q_expert [B], q_next [B], q_init [B0], a0 [B0, A]).
+    """
+    k_next, k_init = jax.random.split(key)
+    a_next = sample_actions(policy, policy_params, batch.next_obs, k_next)[0]
+    a_init = sample_actions(policy, policy_params, batch.init_obs, k_init)[0]
+    q_e = critic.apply(critic_params, batch.obs, batch.action)
+    q_n = critic.apply(critic_params, batch.next_obs, a_next)
+    q_0 = critic.apply(critic_params, batch.init_obs, a_init)
+    return q_e, q_n, q_0, a_init
+
+
+def not_terminated(batch: Batch) -> Array | None:
+    return None if batch.terminated is None else 1.0 - batch.terminated.astype(jnp.float32)
+
+
+def make_dv_critic_step(policy, critic, critic_opt: optax.GradientTransformation, gamma: float,
+                        sampling_params: Callable[[OfflineState], Any],
+                        gradient_penalty_weight: float = 0.0, orthogonal_weight: float = 0.0):
+    """One Adam step on the DV critic loss (Eq. nail_critic) with actions from `sampling_params(state)`:
+    pi~ for ONAIL, the current pi for ValueDice. The policy is not touched."""
+
+    def step(state: OfflineState, batch: Batch, key: Array):
+        k_terms, k_gp = jax.random.split(key)
+        sampler = jax.lax.stop_gradient(sampling_params(state))
+
+        def loss_fn(critic_params):
+            q_e, q_n, q_0, a_init = dv_terms(policy, critic, critic_params, sampler, batch, k_terms)
+            gp = 0.0
+            if gradient_penalty_weight > 0.0:
+                real = jnp.concatenate([batch.obs, batch.action], -1)
+                fake = jnp.concatenate([batch.init_obs, a_init], -1)
+                S = batch.obs.shape[-1]
+                q_single = lambda x: critic.apply(critic_params, x[:S], x[S:])
+                gp = losses.gradient_penalty(q_single, real, fake, k_gp)
+            loss = losses.dv_critic_loss(q_e, q_n, q_0, gamma, not_terminated(batch),
+                                         gradient_penalty=gp, gradient_penalty_weight=gradient_penalty_weight)
+            if orthogonal_weight > 0.0:
+                loss = loss + orthogonal_weight * losses.orthogonal_regularizer(critic_params)
+            return loss
+
+        loss, grads = jax.value_and_grad(loss_fn)(state.critic_params)
+        updates, opt_state = critic_opt.update(grads, state.critic_opt_state, state.critic_params)
+        return state.replace(critic_params=optax.apply_updates(state.critic_params, updates),
+                             critic_opt_state=opt_state), {"loss": loss}
+
+    return step
+
+
+def policy_gradient_step(policy_opt, loss_fn):
+    """Wrap `loss_fn(policy_params, state, batch, key)` into an Adam step on the policy only."""
+
+    def step(state: OfflineState, batch: Batch, key: Array):
+        loss, grads = jax.value_and_grad(loss_fn)(state.policy_params, state, batch, key)
+        updates, opt_state = policy_opt.update(grads, state.policy_opt_state, state.policy_params)
+        return state.replace(policy_params=optax.apply_updates(state.policy_params, updates),
+                             policy_opt_state=opt_state), {"loss": loss}
+
+    return step
+
+
+def init_networks(policy, critic, policy_opt, critic_opt, obs_dim, act_dim, key, policy_params=None):
+    """Fresh parameters and optimiser states; `policy_params` (e.g. from BC) replaces the policy's."""
+    k_pi, k_q = jax.random.split(key)
+    obs, act = dummy_inputs(obs_dim, act_dim)
+    if policy_params is None:
+        policy_params = policy.init(k_pi, obs)
+    critic_params = critic.init(k_q, obs, act) if critic is not None else None
+    return OfflineState(
+        step=jnp.zeros((), jnp.int32),
+        policy_params=policy_params,
+        policy_opt_state=policy_opt.init(policy_params),
+        critic_params=critic_params,
+        critic_opt_state=critic_opt.init(critic_params) if critic is not None else None,
+    )
+
+
+def check_batch(batch: Batch, obs_dim: int, act_dim: int) -> None:
+    chex.assert_rank([batch.obs, batch.action, batch.next_obs, batch.init_obs], 2)
+    chex.assert_equal_shape([batch.obs, batch.next_obs])
+    chex.assert_axis_dimension(batch.obs, 1, obs_dim)
+    chex.assert_axis_dimension(batch.init_obs, 1, obs_dim)
+    chex.assert_axis_dimension(batch.action, 1, act_dim)
+    chex.assert_equal_shape_prefix([batch.obs, batch.action], 1)
+
+
+def hidden_tuple(hidden: Sequence[int]) -> tuple[int, ...]:
+    return tuple(int(h) for h in hidden)

@@ -1,0 +1,237 @@
+"""`make_train(config, dataset, env) -> train(key)`: a whole offline experiment as one pure function.
+
+BC warm start with early stopping, then the algorithm's iterations fused with `lax.scan` (each phase of
+an iteration is itself a scan), with the paper's evaluation rollouts in the environment every
+`eval_every` iterations. `jax.jit(jax.vmap(train))(keys)` runs many seeds in one call; minibatches are
+drawn on the device as indices into device-resident arrays, so no host transfer happens inside.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nail_jax import data as data_lib
+from nail_jax import envs as envs_lib
+from nail_jax.errors import ConfigError, describe
+from nail_jax.offline import bc
+from nail_jax.offline.api import ALGORITHMS, make_algorithm
+from nail_jax.offline.common import Algorithm, Batch, OfflineState, make_config
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """A whole offline experiment. `algo` holds the algorithm's hyperparameters (None = paper defaults),
+    `bc` those of BC (the warm start of ONAIL / ValueDice, or the method itself)."""
+
+    algorithm: str = "onail"
+    algo: Any = None
+    bc: bc.BCConfig = bc.BCConfig()
+    iterations: int = 100  # ONAIL: N_Q + N_pi steps each; ValueDice: 5 + 1; BC: validation blocks
+    eval_every: int = 1  # iterations between evaluations
+    eval_episodes: int = 10
+    episode_length: int = 1000
+    init_states: str = "all"  # s0: "all" expert states (O-NAIL) or the "first" state of each trajectory
+    bc_warm_start: bool = True
+    split_seed: int = 0  # the train/validation split of trajectories
+
+    def resolved_algo(self):
+        if self.algorithm not in ALGORITHMS:
+            raise ConfigError(describe("algorithm", f"one of {sorted(ALGORITHMS)}", repr(self.algorithm),
+                                       "check the spelling"))
+        if self.algorithm == "bc":
+            return self.bc
+        return self.algo if self.algo is not None else make_config(ALGORITHMS[self.algorithm][0], {})
+
+
+class DeviceData(NamedTuple):
+    """Normalised expert arrays on the device."""
+
+    obs: Array  # [N, S]
+    action: Array  # [N, A]
+    next_obs: Array  # [N, S]
+    terminated: Array  # [N]
+    init_obs: Array  # [M, S]
+    val_obs: Array  # [V, S]
+    val_action: Array  # [V, A]
+
+
+class EvalMetrics(NamedTuple):
+    gradient_steps: Array
+    stochastic_return: Array
+    deterministic_return: Array
+    critic_loss: Array  # mean over the last iteration's critic phase (NaN if none)
+    actor_loss: Array  # mean over the last iteration's actor / BC phase
+    bc_val_nll: Array
+
+
+class Carry(NamedTuple):
+    state: Any  # OfflineState, or bc.EarlyStoppingState for BC
+    key: Array
+    bc_steps: Array
+
+
+class TrainProgram(NamedTuple):
+    """The pieces of `train`, exposed so that a driver (the CLIs) can run chunk by chunk with a progress
+    bar and checkpoints: carry, m0 = init(key, data); then carry, m = chunk(carry, data), num_chunks times."""
+
+    init: Callable[[Array, DeviceData], tuple[Carry, EvalMetrics]]
+    chunk: Callable[[Carry, DeviceData], tuple[Carry, EvalMetrics]]
+    num_chunks: int
+    data: DeviceData
+    normalizer: data_lib.Normalizer
+    algorithm: Algorithm
+    config: TrainConfig
+
+    def policy_params(self, carry: Carry):
+        return carry.state.best_params if self.config.algorithm == "bc" else carry.state.policy_params
+
+
+def prepare_data(config: TrainConfig, dataset: data_lib.Dataset) -> tuple[DeviceData, data_lib.Normalizer]:
+    """Split by trajectory, standardise with the training split's statistics, and move to the device."""
+    train_ds, val_ds = data_lib.split_by_trajectory(dataset, config.bc.val_fraction, config.split_seed)
+    norm = data_lib.Normalizer.from_dataset(train_ds)
+    t = train_ds.transitions
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    dd = DeviceData(
+        obs=f32(norm.normalize(t.obs)),
+        action=f32(t.action),
+        next_obs=f32(norm.normalize(t.next_obs)),
+        terminated=jnp.asarray(t.terminated),
+        init_obs=f32(norm.normalize(data_lib.initial_states(train_ds, config.init_states))),
+        val_obs=f32(norm.normalize(val_ds.transitions.obs)),
+        val_action=f32(val_ds.transitions.action),
+    )
+    return dd, norm
+
+
+def sample_batch(d: DeviceData, key: Array, batch_size: int) -> Batch:
+    """A uniform minibatch, drawn on the device (with replacement)."""
+    k1, k2 = jax.random.split(key)
+    i = jax.random.randint(k1, (batch_size,), 0, d.obs.shape[0])
+    j = jax.random.randint(k2, (batch_size,), 0, d.init_obs.shape[0])
+    return Batch(d.obs[i], d.action[i], d.next_obs[i], d.init_obs[j], d.terminated[i])
+
+
+def run_iteration(alg: Algorithm, state: OfflineState, key: Array, d: DeviceData, batch_size: int):
+    """One iteration: each phase as a `lax.scan` of its steps, then the end-of-iteration hook.
+    Returns the state and the mean loss of each phase."""
+    phase_losses = []
+    for phase, k in zip(alg.phases, jax.random.split(key, len(alg.phases))):
+        def body(s, kk, phase=phase):
+            k_b, k_s = jax.random.split(kk)
+            s, m = phase.step(s, sample_batch(d, k_b, batch_size), k_s)
+            return s, m["loss"]
+
+        state, ls = jax.lax.scan(body, state, jax.random.split(k, phase.num_steps))
+        phase_losses.append(ls.mean())
+    state = alg.end_of_iteration(state)
+    return state.replace(step=state.step + alg.steps_per_iteration), phase_losses
+
+
+def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> TrainProgram:
+    """Build the init/chunk functions of an experiment; `make_train` fuses them into `train(key)`."""
+    algo_config = config.resolved_algo()
+    for field in ("iterations", "eval_every", "eval_episodes", "episode_length"):
+        v = getattr(config, field)
+        if not (isinstance(v, int) and v >= 1):
+            raise ConfigError(describe(field, "a positive integer", v, f"pass {field} >= 1"))
+    if config.iterations % config.eval_every:
+        raise ConfigError(describe("eval_every", f"a divisor of iterations={config.iterations}", config.eval_every,
+                                   "choose iterations as a multiple of eval_every"))
+    if env is not None:
+        data_lib.validate(dataset, env.observation_size, env.action_size)
+    else:
+        data_lib.validate(dataset)
+    d, norm = prepare_data(config, dataset)
+    obs_dim, act_dim = dataset.obs_dim, dataset.act_dim
+    batch_size = algo_config.batch_size
+    if batch_size > d.obs.shape[0]:
+        raise ConfigError(describe("batch_size", f"at most the {d.obs.shape[0]} training transitions", batch_size,
+                                   "lower batch_size or use more demonstrations"))
+    alg = make_algorithm(config.algorithm, obs_dim, act_dim, config=algo_config)
+    bc_alg = alg if config.algorithm == "bc" else make_algorithm("bc", obs_dim, act_dim, config=config.bc)
+    norm_dev = data_lib.Normalizer(jnp.asarray(norm.mean), jnp.asarray(norm.std))
+    nan = jnp.full((), jnp.nan)
+
+    def evaluate(params, key):
+        if env is None:
+            return nan, nan
+        r = envs_lib.evaluate(env, alg.policy_apply, params, norm_dev, key, config.eval_episodes,
+                              config.episode_length)
+        return r.stochastic_return, r.deterministic_return
+
+    def bc_block_fn(dd: DeviceData):
+        return bc.make_block(bc_alg, lambda k: sample_batch(dd, k, config.bc.batch_size), dd.val_obs, dd.val_action)
+
+    def bc_fit(key, dd: DeviceData):
+        k_init, k_run = jax.random.split(key)
+        es = bc.init_early_stopping(bc_alg.init(k_init))
+        es, _ = jax.lax.scan(bc_block_fn(dd), es, jax.random.split(k_run, bc.num_blocks(config.bc)))
+        return es
+
+    def metrics(steps, params, key, critic_loss=nan, actor_loss=nan, val=nan):
+        r_s, r_d = evaluate(params, key)
+        return EvalMetrics(jnp.asarray(steps, jnp.int32), r_s, r_d, critic_loss, actor_loss, val)
+
+    if config.algorithm == "bc":
+
+        def init(key, dd):
+            k_init, k_eval, k_carry = jax.random.split(key, 3)
+            es = bc.init_early_stopping(bc_alg.init(k_init))
+            return Carry(es, k_carry, jnp.zeros((), jnp.int32)), metrics(0, es.best_params, k_eval)
+
+        def chunk(carry: Carry, dd):
+            k_next, k_run, k_eval = jax.random.split(carry.key, 3)
+            es, vals = jax.lax.scan(bc_block_fn(dd), carry.state, jax.random.split(k_run, config.eval_every))
+            m = metrics(es.steps_taken, es.best_params, k_eval, val=es.best_val_nll)
+            return Carry(es, k_next, carry.bc_steps), m
+
+    else:
+
+        def init(key, dd):
+            k_bc, k_init, k_eval, k_carry = jax.random.split(key, 4)
+            if config.bc_warm_start:
+                es = bc_fit(k_bc, dd)
+                state, steps, val = alg.init(k_init, es.best_params), es.steps_taken, es.best_val_nll
+            else:
+                state, steps, val = alg.init(k_init), jnp.zeros((), jnp.int32), nan
+            return Carry(state, k_carry, steps), metrics(steps, state.policy_params, k_eval, val=val)
+
+        def chunk(carry: Carry, dd):
+            k_next, k_run, k_eval = jax.random.split(carry.key, 3)
+
+            def body(s, k):
+                s, phase_losses = run_iteration(alg, s, k, dd, batch_size)
+                return s, jnp.stack(phase_losses)
+
+            state, ls = jax.lax.scan(body, carry.state, jax.random.split(k_run, config.eval_every))
+            m = metrics(carry.bc_steps + state.step, state.policy_params, k_eval, ls[-1, 0], ls[-1, -1])
+            return Carry(state, k_next, carry.bc_steps), m
+
+    return TrainProgram(init, chunk, config.iterations // config.eval_every, d, norm, alg, config)
+
+
+def make_train(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Callable:
+    """A pure `train(key) -> (final_state, metrics)` of the whole experiment (PureJaxRL style).
+
+    `metrics` is an `EvalMetrics` with a leading axis of 1 + iterations / eval_every evaluation points
+    (the first right after the BC warm start). `jax.jit(jax.vmap(train))(keys)` runs one seed per key;
+    seed i of a vmapped run equals seed i run alone. The dataset is closed over as device constants; the
+    CLIs use `make_program` instead, which passes it as an argument.
+    """
+    program = make_program(config, dataset, env)
+
+    def train(key: Array):
+        carry, m0 = program.init(key, program.data)
+        carry, ms = jax.lax.scan(lambda c, _: program.chunk(c, program.data), carry, None, length=program.num_chunks)
+        all_m = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), m0, ms)
+        return carry.state, all_m
+
+    train.program = program
+    return train
