@@ -77,7 +77,7 @@ def make_block(alg: Algorithm, sample_batch, val_obs, val_action):
         def body(train, k):
             k_b, k_s = jax.random.split(k)
             new, _ = step(train, sample_batch(k_b), k_s)
-            return new, None
+            return new.replace(step=new.step + 1), None
 
         trained, _ = jax.lax.scan(body, es.train, jax.random.split(key, config.eval_interval_steps))
         # A stopped seed keeps its state; the select costs one pass over the parameters.

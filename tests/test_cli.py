@@ -1,0 +1,103 @@
+"""Tiny end-to-end runs of each offline CLI on the CPU, and the CLI's error messages."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from experiments.common import run
+from nail_jax import data
+from tests.helpers import synthetic_dataset
+
+TINY = ["--num-seeds=2", "--num-demos=4", "--iterations=2", "--eval-every=1", "--eval-episodes=2",
+        "--episode-length=20", "--hidden", "16", "16", "--batch-size=16", "--bc-patience=2"]
+ALGO_FLAGS = {
+    "onail": ["--critic-steps=10", "--actor-steps=20", "--bc-max-steps=100"],
+    "valuedice": ["--bc-max-steps=100"],
+    "bc": ["--actor-steps=50"],
+}
+SUMMARY_FIELDS = {"algorithm", "env", "num_seeds", "num_demos", "per_seed_final_return", "final_return_mean",
+                  "final_return_ci95", "expert_return", "random_return", "normalized_score", "wall_time_s",
+                  "compile_time_s", "device"}
+
+
+@pytest.mark.parametrize("algorithm", ["onail", "valuedice", "bc"])
+def test_cli_tiny_run_writes_all_outputs(tmp_path, algorithm, capsys):
+    out = tmp_path / "run"
+    rc = run(algorithm, "", ["--env=pointmass", f"--output-dir={out}"] + TINY + ALGO_FLAGS[algorithm])
+    assert rc == 0
+    for f in ("config.json", "metrics.csv", "curve.png", "summary.json", "policy.msgpack"):
+        assert (out / f).stat().st_size > 0, f
+    summary = json.loads((out / "summary.json").read_text())
+    assert SUMMARY_FIELDS <= set(summary)
+    assert summary["algorithm"] == algorithm and summary["num_seeds"] == 2 and summary["num_demos"] == 4
+    assert len(summary["per_seed_final_return"]) == 2 and np.isfinite(summary["final_return_mean"])
+    assert summary["device"] == "CPU" and summary["compile_time_s"] > 0
+    rows = (out / "metrics.csv").read_text().strip().splitlines()
+    assert rows[0].startswith("algorithm,env,seed,eval_index,gradient_steps,return_stochastic,return_deterministic")
+    assert len(rows) == 1 + 2 * 3  # 2 seeds x (initial + 2 evaluations)
+    assert (out / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    printed = capsys.readouterr().out
+    assert "compiled in" in printed and "device CPU" in printed
+    # the run refuses to overwrite itself without --overwrite
+    assert run(algorithm, "", ["--env=pointmass", f"--output-dir={out}"] + TINY + ALGO_FLAGS[algorithm]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+
+
+def test_saved_policy_loads_and_acts(tmp_path):
+    from nail_jax.io import load_policy
+
+    out = tmp_path / "run"
+    assert run("bc", "", ["--env=pointmass", f"--output-dir={out}"] + TINY + ALGO_FLAGS["bc"]) == 0
+    act = load_policy(str(out / "policy.msgpack"), seed_index=1)
+    a = np.asarray(act(np.zeros(4, np.float32), deterministic=True))
+    assert a.shape == (2,) and np.all(np.abs(a) <= 1)
+
+
+def _write(tmp_path, name, ds):
+    path = str(tmp_path / name)
+    data.save(ds, path)
+    return path
+
+
+@pytest.mark.parametrize("case, pattern", [
+    ("obs_dim", "dim 4 \\(the environment's observation size\\), found dim 5"),
+    ("nan", "expected finite values"),
+    ("action_bounds", "values in \\[-1, 1\\]"),
+    ("unknown_env", "env: expected one of"),
+    ("too_many_demos", "num_demos: expected 1 <= num_demos <= 6"),
+])
+def test_cli_errors_name_the_problem(tmp_path, capsys, case, pattern):
+    ds = synthetic_dataset(num_traj=6, obs_dim=4)
+    env_arg = None
+    extra = []
+    if case == "obs_dim":
+        env_arg = _write(tmp_path, "d.npz", synthetic_dataset(obs_dim=5))
+    elif case == "nan":
+        obs = ds.transitions.obs.copy()
+        obs[2, 2] = np.nan
+        env_arg = _write(tmp_path, "d.npz", data.Dataset(ds.transitions._replace(obs=obs), ds.metadata))
+    elif case == "action_bounds":
+        act = ds.transitions.action * 3.0
+        env_arg = _write(tmp_path, "d.npz", data.Dataset(ds.transitions._replace(action=act), ds.metadata))
+    elif case == "unknown_env":
+        env_arg = "antt"
+    elif case == "too_many_demos":
+        env_arg = _write(tmp_path, "d.npz", ds)
+        extra = ["--num-demos=7"]
+    rc = run("onail", "", [f"--env={env_arg}", f"--output-dir={tmp_path / 'out'}"] + extra)
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "Fix:" in err
+    import re
+    assert re.search(pattern, err), err
+
+
+def test_cli_help_describes_every_flag():
+    out = subprocess.run([sys.executable, "-m", "experiments.onail", "--help"], capture_output=True, text=True,
+                         check=True).stdout
+    for flag in ("--env", "--num-seeds", "--num-demos", "--iterations", "--critic-steps", "--actor-steps",
+                 "--eval-every", "--backend", "--output-dir", "--seed"):
+        assert flag in out

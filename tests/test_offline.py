@@ -1,0 +1,243 @@
+"""make_update_fn, the phase schedule, vmap-equals-loop, BC early stopping and make_train."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import nail_jax as nj
+from nail_jax import ConfigError
+from nail_jax.offline import bc
+from nail_jax.offline.train import sample_batch
+
+SMALL = dict(hidden=(16, 16), batch_size=8)
+
+
+def _batch(key, obs_dim=11, act_dim=3, B=8):
+    k = jax.random.split(key, 4)
+    return nj.Batch(
+        obs=jax.random.normal(k[0], (B, obs_dim)),
+        action=jnp.tanh(jax.random.normal(k[1], (B, act_dim))),
+        next_obs=jax.random.normal(k[2], (B, obs_dim)),
+        init_obs=jax.random.normal(k[3], (B, obs_dim)),
+    )
+
+
+def _leaves_equal(a, b):
+    return all(bool(jnp.array_equal(x, y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+def test_readme_snippet():
+    from nail_jax import Batch, make_update_fn
+
+    init, update = make_update_fn("onail", obs_dim=11, act_dim=3, hidden=(32, 32), critic_steps=2, actor_steps=3)
+    state = init(jax.random.key(0))
+    batch = _batch(jax.random.key(2))
+    assert isinstance(batch, Batch)
+    state, metrics = jax.jit(update)(state, batch, jax.random.key(1))
+    assert int(state.step) == 1 and np.isfinite(metrics["loss"])
+    key = jax.random.key(3)
+    states = jax.vmap(init)(jax.random.split(key, 8))
+    batches = jax.vmap(_batch)(jax.random.split(jax.random.key(4), 8))
+    states, metrics = jax.jit(jax.vmap(update))(states, batches, jax.random.split(key, 8))
+    assert metrics["loss"].shape == (8,)
+    # the policy is exposed with pure apply / act functions
+    alg = update.algorithm
+    mean, log_std = alg.policy_apply(state.policy_params, batch.obs)
+    assert mean.shape == (8, 3)
+    a = alg.act(state.policy_params, batch.obs, jax.random.key(0))
+    assert a.shape == (8, 3) and jnp.all(jnp.abs(a) <= 1)
+
+
+SNIPPET = """
+import jax, jax.numpy as jnp
+from nail_jax import make_update_fn, Batch
+init, update = make_update_fn("onail", obs_dim=11, act_dim=3, hidden=(32, 32))
+state = init(jax.random.key(0))
+k = jax.random.split(jax.random.key(5), 4)
+batch = Batch(jax.random.normal(k[0], (16, 11)), jnp.tanh(jax.random.normal(k[1], (16, 3))),
+              jax.random.normal(k[2], (16, 11)), jax.random.normal(k[3], (16, 11)))
+state, metrics = jax.jit(update)(state, batch, jax.random.key(1))
+key = jax.random.key(2)
+states = jax.vmap(init)(jax.random.split(key, 8))
+batches = jax.tree.map(lambda x: jnp.broadcast_to(x, (8,) + x.shape), batch)
+keys = jax.random.split(key, 8)
+states, metrics = jax.jit(jax.vmap(update))(states, batches, keys)
+print("ok", metrics["loss"].shape)
+"""
+
+
+def test_readme_snippet_runs_outside_the_repository(tmp_path):
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in __import__("os").environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run([sys.executable, "-c", SNIPPET], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "ok (8,)" in out.stdout
+
+
+def test_onail_schedule_pi_tilde_and_frozen_networks():
+    n_q, n_pi = 3, 4
+    init, update = nj.make_update_fn("onail", 11, 3, critic_steps=n_q, actor_steps=n_pi, **SMALL)
+    update = jax.jit(update)
+    state = init(jax.random.key(0))
+    key = jax.random.key(1)
+    for step in range(2 * (n_q + n_pi) + 1):
+        key, kb, ku = jax.random.split(key, 3)
+        new, m = update(state, _batch(kb), ku)
+        in_critic_phase = step % (n_q + n_pi) < n_q
+        assert int(m["phase"]) == (0 if in_critic_phase else 1)
+        if in_critic_phase:
+            assert _leaves_equal(new.policy_params, state.policy_params)  # the actor does not move
+            assert not _leaves_equal(new.critic_params, state.critic_params)
+        else:
+            assert _leaves_equal(new.critic_params, state.critic_params)  # the critic does not move
+            assert not _leaves_equal(new.policy_params, state.policy_params)
+        boundary = (step + 1) % (n_q + n_pi) == 0
+        if boundary:
+            assert _leaves_equal(new.pi_tilde_params, new.policy_params)  # pi~ <- pi
+            assert not _leaves_equal(new.pi_tilde_params, state.pi_tilde_params)
+        else:
+            assert _leaves_equal(new.pi_tilde_params, state.pi_tilde_params)  # frozen in between
+        state = new
+
+
+def test_valuedice_schedule_five_to_one():
+    init, update = nj.make_update_fn("valuedice", 11, 3, **SMALL)
+    update = jax.jit(update)
+    state = init(jax.random.key(0))
+    phases = []
+    for i in range(12):
+        state, m = update(state, _batch(jax.random.key(i)), jax.random.key(100 + i))
+        phases.append(int(m["phase"]))
+    assert phases == [0, 0, 0, 0, 0, 1] * 2
+
+
+def test_bc_update_lowers_nll():
+    init, update = nj.make_update_fn("bc", 11, 3, hidden=(32, 32), lr=1e-2)
+    state = init(jax.random.key(0))
+    batch = _batch(jax.random.key(1), B=32)
+    first = None
+    update = jax.jit(update)
+    for i in range(50):
+        state, m = update(state, batch, jax.random.key(i))
+        first = m["loss"] if first is None else first
+    assert m["loss"] < first - 0.5
+
+
+def test_vmapped_update_equals_loop():
+    init, update = nj.make_update_fn("onail", 11, 3, critic_steps=2, actor_steps=2, **SMALL)
+    keys = jax.random.split(jax.random.key(0), 3)
+    states = jax.vmap(init)(keys)
+    batches = jax.vmap(_batch)(jax.random.split(jax.random.key(1), 3))
+    ukeys = jax.random.split(jax.random.key(2), 3)
+    vupdate = jax.jit(jax.vmap(update))
+    supdate = jax.jit(update)
+    vs = states
+    singles = [init(k) for k in keys]
+    for t in range(4):
+        vs, _ = vupdate(vs, batches, ukeys)
+        singles = [supdate(s, jax.tree.map(lambda x: x[i], batches), ukeys[i])[0] for i, s in enumerate(singles)]
+    for i, s in enumerate(singles):
+        for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x: x[i], vs.policy_params)), jax.tree.leaves(s.policy_params)):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_config_errors():
+    with pytest.raises(ConfigError, match="algorithm: expected one of"):
+        nj.make_update_fn("gail_offline", 3, 1)
+    with pytest.raises(ConfigError, match="actor_lr: expected a positive learning rate, found -0.1"):
+        nj.make_update_fn("onail", 3, 1, actor_lr=-0.1)
+    with pytest.raises(ConfigError, match=r"gamma: expected a discount in \[0, 1\), found 1.0"):
+        nj.make_update_fn("valuedice", 3, 1, gamma=1.0)
+    with pytest.raises(ConfigError, match=r"found \['critic_stepz'\]"):
+        nj.make_update_fn("onail", 3, 1, critic_stepz=3)
+    with pytest.raises(ConfigError, match="obs_dim"):
+        nj.make_update_fn("bc", 0, 1)
+    with pytest.raises(ConfigError, match="kl"):
+        nj.make_update_fn("onail", 3, 1, kl="exact")
+
+
+def test_wrong_batch_shape_is_rejected():
+    init, update = nj.make_update_fn("bc", 11, 3, **SMALL)
+    with pytest.raises(AssertionError):
+        update(init(jax.random.key(0)), _batch(jax.random.key(1), obs_dim=10), jax.random.key(2))
+
+
+# ---------------------------------------------------------------------------------------------------
+# make_train on the pure-JAX point mass
+# ---------------------------------------------------------------------------------------------------
+
+
+def _tiny_config(algorithm, **kw):
+    algo = {"onail": nj.ONAILConfig(critic_steps=20, actor_steps=40, **SMALL),
+            "valuedice": nj.ValueDiceConfig(**SMALL), "bc": None}[algorithm]
+    bc_cfg = nj.BCConfig(hidden=SMALL["hidden"], batch_size=8, max_steps=200, eval_interval_steps=50, patience=2,
+                         lr=1e-3)
+    base = dict(algorithm=algorithm, algo=algo, bc=bc_cfg, iterations=4, eval_every=2, eval_episodes=2,
+                episode_length=20)
+    base.update(kw)
+    return nj.TrainConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def pointmass():
+    return nj.data.select_trajectories(nj.load_demos("pointmass"), 6, seed=0), nj.envs.make_env("pointmass")
+
+
+def test_make_train_vmap_equals_single_seed(pointmass):
+    ds, env = pointmass
+    train = nj.make_train(_tiny_config("onail"), ds, env)
+    keys = jax.random.split(jax.random.key(0), 2)
+    states, ms = jax.jit(jax.vmap(train))(keys)
+    assert ms.stochastic_return.shape == (2, 3)  # evaluation after BC, then every 2 of 4 iterations
+    bc_steps = int(ms.gradient_steps[0, 0])
+    np.testing.assert_array_equal(ms.gradient_steps[0], [bc_steps, bc_steps + 120, bc_steps + 240])
+    assert np.all(np.isfinite(ms.stochastic_return)) and np.all(np.isfinite(ms.deterministic_return))
+    s1, m1 = jax.jit(train)(keys[1])
+    np.testing.assert_allclose(ms.stochastic_return[1], m1.stochastic_return, rtol=1e-4, atol=1e-4)
+    for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x: x[1], states.policy_params)), jax.tree.leaves(s1.policy_params)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("algorithm", ["bc", "valuedice"])
+def test_make_train_runs_each_algorithm(pointmass, algorithm):
+    ds, env = pointmass
+    kw = dict(iterations=60, eval_every=30) if algorithm == "valuedice" else {}
+    _, ms = jax.jit(nj.make_train(_tiny_config(algorithm, **kw), ds, env))(jax.random.key(0))
+    assert ms.stochastic_return.shape == (3,) and np.all(np.isfinite(ms.stochastic_return))
+
+
+def test_bc_early_stopping_restores_best_parameters(pointmass):
+    ds, _ = pointmass
+    bc_cfg = nj.BCConfig(hidden=(16, 16), batch_size=8, eval_interval_steps=50, patience=1, lr=5e-2)
+    program = nj.make_program(_tiny_config("bc", bc=bc_cfg), ds, None)
+    alg = program.algorithm
+    cfg = alg.config
+    d = program.data
+    block = bc.make_block(alg, lambda k: sample_batch(d, k, cfg.batch_size), d.val_obs, d.val_action)
+    es = bc.init_early_stopping(alg.init(jax.random.key(0)))
+    es, vals = jax.jit(lambda es, ks: jax.lax.scan(block, es, ks))(es, jax.random.split(jax.random.key(1), 30))
+    best_nll = bc.nll(alg.policy, es.best_params, d.val_obs, d.val_action)
+    np.testing.assert_allclose(best_nll, es.best_val_nll, rtol=1e-6)
+    np.testing.assert_allclose(es.best_val_nll, np.min(np.asarray(vals)), rtol=1e-6)
+    # patience 1 at a large learning rate stops well before 30 checks, and then nothing moves
+    assert bool(es.stopped) and int(es.steps_taken) < 30 * 50
+    assert int(es.train.step) == int(es.steps_taken)
+    es2, _ = jax.jit(block)(es, jax.random.key(5))
+    assert _leaves_equal(es2.train.policy_params, es.train.policy_params)
+    assert _leaves_equal(es2.best_params, es.best_params)
+    final_nll = bc.nll(alg.policy, es.train.policy_params, d.val_obs, d.val_action)
+    assert best_nll <= final_nll
+
+
+def test_make_train_rejects_bad_inputs(pointmass):
+    ds, env = pointmass
+    with pytest.raises(ConfigError, match="eval_every"):
+        nj.make_train(_tiny_config("onail", eval_every=3), ds, env)
+    with pytest.raises(ConfigError, match="batch_size: expected at most"):
+        nj.make_train(_tiny_config("onail", algo=nj.ONAILConfig(batch_size=10_000)), ds, env)
+    wrong = nj.envs.PointMass()
+    wrong.observation_size = 5
+    with pytest.raises(nj.DatasetError, match="dim 5"):
+        nj.make_train(_tiny_config("onail"), ds, wrong)
