@@ -101,3 +101,15 @@ def test_cli_help_describes_every_flag():
     for flag in ("--env", "--num-seeds", "--num-demos", "--iterations", "--critic-steps", "--actor-steps",
                  "--eval-every", "--backend", "--output-dir", "--seed"):
         assert flag in out
+
+
+def test_offline_benchmark_tiny_mode_writes_its_table(tmp_path, capsys):
+    from benchmarks.offline_throughput import main
+
+    out = tmp_path / "bench.json"
+    results = main(["--tiny", "--algorithms", "onail", "bc", "--seeds", "1", "2", "--out", str(out)])
+    saved = json.loads(out.read_text())
+    modes = {(r["algorithm"], r["seeds"], r["mode"]) for r in saved["rows"]}
+    assert ("onail", 2, "fused") in modes and ("onail", 2, "loop") in modes and ("bc", 2, "sequential") in modes
+    assert all(r["rate"] > 0 for r in saved["rows"]) and saved["device"] == "CPU"
+    assert "seed-updates/s" in capsys.readouterr().out

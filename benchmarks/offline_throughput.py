@@ -1,0 +1,169 @@
+"""Offline update throughput: seed-updates/s, compile time and peak device memory for ONAIL, ValueDice
+and BC, at the paper's network and batch sizes with ant's dims (27 / 8), swept over vmapped seeds.
+
+The same work is measured three ways:
+  (a) fused: the library's path, one jitted call of `lax.scan` over the steps of an iteration, `vmap` over seeds;
+  (b) loop:  a Python loop calling a jitted single-seed `update` once per step and seed, as a typical port
+             of the reference code would run;
+  (c) sequential: the fused single-seed program run once per seed, one after another.
+
+    python benchmarks/offline_throughput.py                  # full sweep, prints a table, writes JSON
+    python benchmarks/offline_throughput.py --tiny           # seconds on a CPU (used by the tests)
+
+This is a measurement, never a test: it asserts nothing about speed.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import nail_jax as nj
+from nail_jax.offline.train import DeviceData, run_iteration, sample_batch
+
+
+def synthetic_data(n: int, obs_dim: int, act_dim: int, seed: int = 0) -> DeviceData:
+    rng = np.random.default_rng(seed)
+    f = lambda *s: jnp.asarray(rng.normal(size=s).astype(np.float32))
+    return DeviceData(f(n, obs_dim), jnp.tanh(f(n, act_dim)), f(n, obs_dim), jnp.zeros(n, bool), f(n, obs_dim),
+                      f(64, obs_dim), jnp.tanh(f(64, act_dim)))
+
+
+def algorithm(name: str, obs_dim: int, act_dim: int, hidden, batch: int, critic_steps: int, actor_steps: int):
+    kw = dict(hidden=tuple(hidden), batch_size=batch)
+    if name == "onail":
+        kw.update(critic_steps=critic_steps, actor_steps=actor_steps)
+    return nj.make_algorithm(name, obs_dim, act_dim, **kw)
+
+
+def peak_memory_bytes():
+    stats = jax.devices()[0].memory_stats()
+    return None if not stats else stats.get("peak_bytes_in_use")
+
+
+def make_fused(alg, d: DeviceData, seeds: int, iterations: int):
+    """Compile the fused path (`iterations` iterations in one call, vmapped over `seeds`).
+    Returns (compile_s, run) where run() executes one call to completion and returns its seconds."""
+    batch = alg.config.batch_size
+
+    def run_iterations(state, key):
+        def body(s, k):
+            return run_iteration(alg, s, k, d, batch)[0], None
+        return jax.lax.scan(body, state, jax.random.split(key, iterations))[0]
+
+    fn = jax.jit(jax.vmap(run_iterations), donate_argnums=0)
+    holder = {"states": jax.jit(jax.vmap(alg.init))(jax.random.split(jax.random.key(0), seeds)), "i": 0}
+    t0 = time.perf_counter()
+    compiled = fn.lower(holder["states"], jax.random.split(jax.random.key(0), seeds)).compile()
+    compile_s = time.perf_counter() - t0
+
+    def run():
+        holder["i"] += 1
+        keys = jax.random.split(jax.random.key(holder["i"]), seeds)
+        jax.block_until_ready(keys)
+        t = time.perf_counter()
+        holder["states"] = jax.block_until_ready(compiled(holder["states"], keys))
+        return time.perf_counter() - t
+
+    run()  # warm-up
+    return compile_s, run
+
+
+def time_loop(name, alg_kwargs, d: DeviceData, seeds: int, steps: int):
+    """seed-updates/s of a Python loop over steps and seeds calling a jitted single-seed update."""
+    init, update = nj.make_update_fn(name, d.obs.shape[1], d.action.shape[1], **alg_kwargs)
+    update = jax.jit(update)
+    sample = jax.jit(lambda k: sample_batch(d, k, alg_kwargs["batch_size"]))
+    states = [init(jax.random.key(i)) for i in range(seeds)]
+    key = jax.random.key(0)
+
+    def loop(key, steps):
+        for t in range(steps):
+            for i in range(seeds):
+                key, kb, ku = jax.random.split(key, 3)
+                states[i], m = update(states[i], sample(kb), ku)
+        jax.block_until_ready(states)
+        return key
+
+    key = loop(key, 2)  # compiles update, sampling and the eager key splits
+    t0 = time.perf_counter()
+    loop(key, steps)
+    return steps * seeds / (time.perf_counter() - t0)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--algorithms", nargs="+", default=["onail", "valuedice", "bc"])
+    p.add_argument("--seeds", type=int, nargs="+", default=[1, 8, 64, 256])
+    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--obs-dim", type=int, default=27)
+    p.add_argument("--act-dim", type=int, default=8)
+    p.add_argument("--dataset-size", type=int, default=50_000)
+    p.add_argument("--critic-steps", type=int, default=100, help="ONAIL N_Q of the timed iteration")
+    p.add_argument("--actor-steps", type=int, default=1000, help="ONAIL N_pi of the timed iteration")
+    p.add_argument("--fused-steps", type=int, default=2200, help="approximate gradient steps per timed fused call")
+    p.add_argument("--loop-steps", type=int, default=50, help="steps per seed timed in the Python loop")
+    p.add_argument("--loop-max-seeds", type=int, default=64, help="largest seed count timed in the loop")
+    p.add_argument("--sequential-max-seeds", type=int, default=8, help="largest seed count run one after another")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out", default="benchmarks/results/offline_throughput.json")
+    p.add_argument("--tiny", action="store_true", help="a seconds-long smoke run")
+    args = p.parse_args(argv)
+    if args.tiny:
+        args.seeds, args.hidden, args.batch_size, args.dataset_size = [1, 2], [16, 16], 16, 500
+        args.critic_steps, args.actor_steps, args.fused_steps, args.loop_steps = 2, 4, 12, 3
+        args.loop_max_seeds, args.sequential_max_seeds, args.repeats = 2, 2, 1
+
+    d = synthetic_data(args.dataset_size, args.obs_dim, args.act_dim)
+    device = jax.devices()[0]
+    results = {"device": "CPU" if device.platform == "cpu" else device.device_kind, "jax": jax.__version__,
+               "host": platform.node(), "args": vars(args), "rows": []}
+
+    def save():
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        from nail_jax.io import atomic_write_json
+        atomic_write_json(args.out, results)
+
+    print(f"device: {results['device']}, jax {jax.__version__}")
+    header = f"{'algorithm':<10} {'seeds':>6} {'mode':<11} {'seed-updates/s':>15} {'compile s':>10} {'peak MiB':>9}"
+    print(header)
+    for name in args.algorithms:
+        alg = algorithm(name, args.obs_dim, args.act_dim, args.hidden, args.batch_size, args.critic_steps,
+                        args.actor_steps)
+        iterations = max(1, args.fused_steps // alg.steps_per_iteration)
+        alg_kwargs = dict(hidden=tuple(args.hidden), batch_size=args.batch_size)
+        if name == "onail":
+            alg_kwargs.update(critic_steps=args.critic_steps, actor_steps=args.actor_steps)
+        single_run = None
+        for seeds in args.seeds:
+            compile_s, run = make_fused(alg, d, seeds, iterations)
+            steps = iterations * alg.steps_per_iteration
+            rows = [dict(mode="fused", rate=steps * seeds / float(np.median([run() for _ in range(args.repeats)])),
+                         compile_s=compile_s)]
+            if seeds == 1:
+                single_run = run
+            if seeds <= args.loop_max_seeds:
+                rows.append(dict(mode="loop", rate=time_loop(name, alg_kwargs, d, seeds, args.loop_steps), compile_s=None))
+            if seeds <= args.sequential_max_seeds and single_run is not None:
+                total = sum(single_run() for _ in range(seeds))  # the single-seed program once per seed
+                rows.append(dict(mode="sequential", rate=steps * seeds / total, compile_s=None))
+            for r in rows:
+                r.update(algorithm=name, seeds=seeds, peak_bytes=peak_memory_bytes())
+                results["rows"].append(r)
+                peak = "" if r["peak_bytes"] is None else f"{r['peak_bytes'] / 2**20:.0f}"
+                comp = "" if r["compile_s"] is None else f"{r['compile_s']:.1f}"
+                print(f"{name:<10} {seeds:>6} {r['mode']:<11} {r['rate']:>15,.0f} {comp:>10} {peak:>9}", flush=True)
+            save()
+    print(f"wrote {args.out}")
+    return results
+
+
+if __name__ == "__main__":
+    main()
