@@ -87,18 +87,24 @@ class EvalResult(NamedTuple):
     deterministic_returns: Array  # [E]
 
 
-def rollout_returns(env, act: Callable[[Array, Array], Array], key: Array, num_episodes: int,
-                    episode_length: int) -> Array:
+def rollout_returns(env, act: Callable[..., Array], key: Array, num_episodes: int, episode_length: int,
+                    episode_flags: Array | None = None) -> Array:
     """Undiscounted returns [num_episodes] of `act(obs, key) -> action`, vmapped over episodes and
-    scanned over steps; rewards after the first `done` are masked (Brax keeps stepping the physics)."""
+    scanned over steps; rewards after the first `done` are masked (Brax keeps stepping the physics).
 
-    def episode(key):
+    With `episode_flags` [num_episodes], the policy is called as `act(obs, key, flag)`, so one compiled
+    rollout can serve several policies (evaluation runs stochastic and deterministic episodes together,
+    which halves the compile time of a Brax environment's step).
+    """
+
+    def episode(key, flag):
         k_reset, k_act = jax.random.split(key)
         state = env.reset(k_reset)
 
         def body(carry, k):
             state, alive, ret = carry
-            nxt = env.step(state, act(state.obs, k))
+            action = act(state.obs, k) if flag is None else act(state.obs, k, flag)
+            nxt = env.step(state, action)
             ret = ret + alive * nxt.reward
             alive = alive * (1.0 - nxt.done)
             return (nxt, alive, ret), None
@@ -107,7 +113,10 @@ def rollout_returns(env, act: Callable[[Array, Array], Array], key: Array, num_e
         (_, _, ret), _ = jax.lax.scan(body, (state, jnp.ones(()), jnp.zeros(())), keys)
         return ret
 
-    return jax.vmap(episode)(jax.random.split(key, num_episodes))
+    keys = jax.random.split(key, num_episodes)
+    if episode_flags is None:
+        return jax.vmap(lambda k: episode(k, None))(keys)
+    return jax.vmap(episode)(keys, episode_flags)
 
 
 def evaluate(env, policy_apply: Callable, policy_params, normalizer, key: Array, num_episodes: int = 10,
@@ -115,20 +124,16 @@ def evaluate(env, policy_apply: Callable, policy_params, normalizer, key: Array,
     """The paper's protocol: mean return of `num_episodes` rollouts of the stochastic policy, and of the
     deterministic one (tanh of the mean), both through the training observation normalisation.
 
-    `policy_apply(params, obs) -> (mean, log_std)`; `normalizer` has `.mean` and `.std`.
+    `policy_apply(params, obs) -> (mean, log_std)`; `normalizer` has `.mean` and `.std`. Both kinds of
+    episode run in one batched rollout of 2 * num_episodes environments.
     """
     from nail_jax import distributions
 
-    def dist(obs):
-        return policy_apply(policy_params, (obs - normalizer.mean) / normalizer.std)
+    def act(obs, k, deterministic):
+        mean, log_std = policy_apply(policy_params, (obs - normalizer.mean) / normalizer.std)
+        return jnp.where(deterministic, distributions.mode(mean), distributions.sample(k, mean, log_std)[0])
 
-    def stochastic(obs, k):
-        return distributions.sample(k, *dist(obs))[0]
-
-    def deterministic(obs, k):
-        return distributions.mode(dist(obs)[0])
-
-    k1, k2 = jax.random.split(key)
-    r_s = rollout_returns(env, stochastic, k1, num_episodes, episode_length)
-    r_d = rollout_returns(env, deterministic, k2, num_episodes, episode_length)
+    flags = jnp.arange(2 * num_episodes) >= num_episodes
+    returns = rollout_returns(env, act, key, 2 * num_episodes, episode_length, flags)
+    r_s, r_d = returns[:num_episodes], returns[num_episodes:]
     return EvalResult(r_s.mean(), r_d.mean(), r_s, r_d)

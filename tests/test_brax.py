@@ -1,0 +1,30 @@
+"""The Brax (MJX) path on the CPU: demonstrations with terminations, and a tiny make_train whose
+evaluation rolls out in the Brax environment. Slow (Brax compiles for tens of seconds), still run in CI."""
+import jax
+import numpy as np
+import pytest
+
+import nail_jax as nj
+from nail_jax import experts
+
+
+@pytest.mark.slow
+def test_brax_hopper_demos_and_onail_evaluation():
+    env = nj.envs.make_env("hopper", "mjx")
+    assert (env.observation_size, env.action_size) == (11, 3)
+    act = lambda obs, k: jax.random.uniform(k, (env.action_size,), minval=-1.0, maxval=1.0)
+    ds = experts.collect_demonstrations(env, act, jax.random.key(0), 4, 40, {"env": "hopper", "backend": "mjx"})
+    t = ds.transitions
+    # a random hopper falls: episodes end by termination, which stays apart from truncation
+    assert t.terminated.sum() >= 1 and not (t.terminated & t.truncated).any()
+    assert (t.terminated | t.truncated).sum() == 4
+    returns = np.bincount(t.episode_id, weights=t.reward)
+    np.testing.assert_allclose(returns, ds.metadata["trajectory_returns"], rtol=1e-4)
+
+    cfg = nj.TrainConfig(
+        algorithm="onail", algo=nj.ONAILConfig(hidden=(16, 16), batch_size=16, critic_steps=5, actor_steps=5),
+        bc=nj.BCConfig(hidden=(16, 16), batch_size=16, max_steps=20, eval_interval_steps=10),
+        iterations=2, eval_every=1, eval_episodes=2, episode_length=40)
+    _, m = jax.jit(nj.make_train(cfg, ds, env))(jax.random.key(0))
+    assert m.stochastic_return.shape == (3,)
+    assert np.all(np.isfinite(m.stochastic_return)) and np.all(np.isfinite(m.deterministic_return))
