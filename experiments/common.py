@@ -36,7 +36,7 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=f"python -m experiments.{algorithm}", description=doc,
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     d = PAPER[algorithm]
-    p.add_argument("--env", required=True,
+    p.add_argument("--env", default=None,
                    help=f"environment name ({', '.join(nj.envs.ENV_NAMES)}) whose bundled demonstrations to use, "
                         "or a path to a dataset .npz (nail_jax, O-NAIL or ValueDice format)")
     p.add_argument("--num-seeds", type=int, default=10, help="seeds trained in one vmapped call")
@@ -71,6 +71,8 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="base seed: selects demos and derives the per-seed keys")
     p.add_argument("--output-dir", default=None, help="run folder (default runs/<algorithm>-<env>)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run in --output-dir")
+    p.add_argument("--resume", metavar="DIR", default=None,
+                   help="continue the run in DIR from its last checkpoint, with the flags it was started with")
     return p
 
 
@@ -126,16 +128,62 @@ def device_name() -> str:
 
 
 def run(algorithm: str, doc: str, argv=None) -> int:
-    args = build_parser(algorithm, doc).parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(algorithm, doc)
+    args = parser.parse_args(argv)
     try:
+        if args.resume:
+            argv = resume_argv(args.resume, algorithm)
+            args = parser.parse_args(argv)
+            args.resume = True
+        elif args.env is None:
+            parser.error("--env is required (or --resume DIR)")
         return _run(algorithm, args, argv)
     except NailError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
 
+def resume_argv(run_dir: str, algorithm: str) -> list[str]:
+    """The flags a run was started with, read from its config.json, pointed at the same folder."""
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        raise NailError(f"--resume: expected {path!r}, found no such file. Fix: pass the folder of a started run.")
+    with open(path) as f:
+        cfg = json.load(f)
+    if cfg.get("algorithm") != algorithm:
+        raise NailError(f"--resume: expected a {algorithm} run, found a {cfg.get('algorithm')!r} run in {run_dir!r}. "
+                        f"Fix: use python -m experiments.{cfg.get('algorithm')} --resume {run_dir}")
+    argv = [a for a in cfg["argv"] if not a.startswith("--output-dir") and a != "--overwrite"]
+    return argv + [f"--output-dir={run_dir}"]
+
+
+class _StopFlag:
+    """SIGINT / SIGTERM set a flag; the run stops after the chunk in flight, checkpoints, and exits."""
+
+    def __init__(self):
+        self.signum = None
+
+    def __call__(self, signum, frame):
+        self.signum = signum
+
+    def install(self):
+        import signal
+
+        self.previous = {s: signal.signal(s, self) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def restore(self):
+        import signal
+
+        for s, h in self.previous.items():
+            signal.signal(s, h)
+
+
 def _run(algorithm: str, args, argv) -> int:
     from tqdm import tqdm
+
+    from nail_jax import checkpoint
 
     ds_all, env_name = resolve_dataset(args)
     env = nj.envs.make_env(env_name, args.backend)
@@ -145,16 +193,19 @@ def _run(algorithm: str, args, argv) -> int:
     ds = ds_all if args.num_demos is None else nj.data.select_trajectories(ds_all, args.num_demos, args.seed)
     config = make_config(algorithm, args, ds)
     out = args.output_dir or os.path.join("runs", f"{algorithm}-{env_name}")
-    prepare_output_dir(out, args.overwrite)
+    ckpt_path = os.path.join(out, "checkpoint.msgpack")
+    if not args.resume:
+        prepare_output_dir(out, args.overwrite)
 
     program = nj.make_program(config, ds, env)
     keys = jax.random.split(jax.random.key(args.seed), args.num_seeds)
     device = device_name()
-    command = "python -m experiments." + algorithm + " " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
-    nio.atomic_write_json(os.path.join(out, "config.json"), {
-        "algorithm": algorithm, "env": env_name, "dataset": args.env, "num_seeds": args.num_seeds,
-        "num_demos": ds.num_trajectories, "seed": args.seed, "backend": args.backend, "device": device,
-        "command": command, "train_config": dataclasses.asdict(config)})
+    command = "python -m experiments." + algorithm + " " + " ".join(shlex.quote(a) for a in argv)
+    if not args.resume:
+        nio.atomic_write_json(os.path.join(out, "config.json"), {
+            "algorithm": algorithm, "env": env_name, "dataset": args.env, "num_seeds": args.num_seeds,
+            "num_demos": ds.num_trajectories, "seed": args.seed, "backend": args.backend, "device": device,
+            "command": command, "argv": argv, "train_config": dataclasses.asdict(config)})
     print(f"{algorithm} on {env_name}: {ds.num_trajectories} demos, {len(ds)} transitions, "
           f"{args.num_seeds} seeds, device {device}")
 
@@ -168,17 +219,39 @@ def _run(algorithm: str, args, argv) -> int:
     print(f"compiled in {compile_s:.1f} s")
 
     t0 = time.perf_counter()
-    carry, m0 = init_c(keys, program.data)
-    history = [jax.device_get(m0)]
-    with tqdm(total=program.num_chunks, desc=algorithm, unit="eval", dynamic_ncols=True) as bar:
-        for _ in range(program.num_chunks):
-            carry, m = chunk_c(carry, program.data)
-            m = jax.device_get(m)  # the only host transfer: one small record per evaluation
-            history.append(m)
-            bar.set_postfix(ret=f"{np.nanmean(m.stochastic_return):.1f}")
-            bar.update()
+    if args.resume:
+        carry, extra = checkpoint.load(ckpt_path, carry_shape)
+        history = [nj.offline.train.EvalMetrics(**{k: np.asarray(v) for k, v in h.items()}) for h in extra["history"]]
+        done, prior_wall = int(extra["chunks_done"]), float(extra["wall_time_s"])
+        print(f"resuming from evaluation {done}/{program.num_chunks} in {out}")
+    else:
+        carry, m0 = init_c(keys, program.data)
+        history, done, prior_wall = [jax.device_get(m0)], 0, 0.0
+
+    def save_checkpoint(n_done):
+        checkpoint.save(ckpt_path, carry, {
+            "chunks_done": n_done, "wall_time_s": prior_wall + time.perf_counter() - t0,
+            "history": [{k: np.asarray(v) for k, v in h._asdict().items()} for h in history]})
+
+    stop = _StopFlag().install()
+    try:
+        with tqdm(total=program.num_chunks, initial=done, desc=algorithm, unit="eval", dynamic_ncols=True) as bar:
+            for i in range(done, program.num_chunks):
+                carry, m = chunk_c(carry, program.data)
+                m = jax.device_get(m)  # the only host transfer: one small record per evaluation
+                history.append(m)
+                save_checkpoint(i + 1)
+                bar.set_postfix(ret=f"{np.nanmean(m.stochastic_return):.1f}")
+                bar.update()
+                if stop.signum is not None:
+                    print(f"\ninterrupted (signal {stop.signum}) after evaluation {i + 1}/{program.num_chunks}; "
+                          f"checkpoint saved. Resume with: python -m experiments.{algorithm} --resume {out}",
+                          file=sys.stderr)
+                    return 130
+    finally:
+        stop.restore()
     jax.block_until_ready(carry)
-    wall_s = time.perf_counter() - t0
+    wall_s = prior_wall + time.perf_counter() - t0
 
     metrics = jax.tree.map(lambda *xs: np.stack(xs, axis=1), *history)  # [seeds, evals]
     write_outputs(out, algorithm, env_name, args, ds, program, carry, metrics, wall_s, compile_s, device)
@@ -191,7 +264,7 @@ def write_outputs(out, algorithm, env_name, args, ds, program, carry, metrics, w
     rows = io.StringIO()
     w = csv.writer(rows)
     fields = ["algorithm", "env", "seed", "eval_index", "gradient_steps", "return_stochastic",
-              "return_deterministic", "normalized_score", "critic_loss", "actor_loss", "bc_val_nll"]
+              "return_deterministic", "normalized_score", "critic_loss", "actor_loss", "bc_val_nll", "diverged_at"]
     w.writerow(fields)
     S, E = metrics.stochastic_return.shape
     for s in range(S):
@@ -200,7 +273,8 @@ def write_outputs(out, algorithm, env_name, args, ds, program, carry, metrics, w
             w.writerow([algorithm, env_name, s, e, int(metrics.gradient_steps[s, e]), f"{r:.6g}",
                         f"{metrics.deterministic_return[s, e]:.6g}",
                         f"{float(normalized_score(r, expert, random_)):.6g}", f"{metrics.critic_loss[s, e]:.6g}",
-                        f"{metrics.actor_loss[s, e]:.6g}", f"{metrics.bc_val_nll[s, e]:.6g}"])
+                        f"{metrics.actor_loss[s, e]:.6g}", f"{metrics.bc_val_nll[s, e]:.6g}",
+                        int(metrics.diverged_at[s, e])])
     nio.atomic_write_text(os.path.join(out, "metrics.csv"), rows.getvalue())
 
     final = metrics.stochastic_return[:, -1]
@@ -226,7 +300,11 @@ def write_outputs(out, algorithm, env_name, args, ds, program, carry, metrics, w
         "gradient_steps": int(metrics.gradient_steps[:, -1].max()),
         "wall_time_s": wall_s, "compile_time_s": compile_s, "device": device,
         "seed_updates_per_s": float(metrics.gradient_steps[:, -1].sum() / wall_s),
+        "diverged_seeds": {str(i): int(d) for i, d in enumerate(metrics.diverged_at[:, -1]) if d >= 0},
     }
+    if summary["diverged_seeds"]:
+        print(f"warning: seeds diverged and were frozen at their last finite state (seed: gradient step): "
+              f"{summary['diverged_seeds']}", file=sys.stderr)
     nio.atomic_write_json(os.path.join(out, "summary.json"), summary)
     print(f"final return {final_mean:.2f} +- {final_ci:.2f} (95% CI over {S} seeds); normalised score "
           f"{summary['normalized_score']:.3f}; run {wall_s:.1f} s + compile {compile_s:.1f} s on {device}")

@@ -241,3 +241,31 @@ def test_make_train_rejects_bad_inputs(pointmass):
     wrong.observation_size = 5
     with pytest.raises(nj.DatasetError, match="dim 5"):
         nj.make_train(_tiny_config("onail"), ds, wrong)
+
+
+def test_planted_diverging_seed_is_frozen_and_others_continue(pointmass):
+    ds, env = pointmass
+    program = nj.make_program(_tiny_config("onail", iterations=4, eval_every=2), ds, env)
+    init = jax.jit(jax.vmap(program.init, in_axes=(0, None)))
+    chunk = jax.jit(jax.vmap(program.chunk, in_axes=(0, None)))
+    keys = jax.random.split(jax.random.key(0), 3)
+    carry, m0 = init(keys, program.data)
+    # Plant: seed 1's critic weights are scaled so that its activations overflow float32 (finite params, inf loss).
+    scale = jnp.array([1.0, 1e19, 1.0])
+    planted_critic = jax.tree.map(lambda x: x * scale.reshape((3,) + (1,) * (x.ndim - 1)), carry.state.critic_params)
+    planted = carry._replace(state=carry.state.replace(critic_params=planted_critic))
+    c_ref, c_bad = carry, planted
+    for _ in range(program.num_chunks):
+        c_ref, m_ref = chunk(c_ref, program.data)
+        c_bad, m_bad = chunk(c_bad, program.data)
+    bc_steps = int(m0.gradient_steps[1])
+    np.testing.assert_array_equal(m_bad.diverged_at, [-1, bc_steps, -1])  # frozen at its first update
+    # the frozen seed kept its last finite state: its planted starting parameters
+    assert _leaves_equal(jax.tree.map(lambda x: x[1], c_bad.state.policy_params),
+                         jax.tree.map(lambda x: x[1], planted.state.policy_params))
+    assert nj.offline.train.all_finite(c_bad.state.policy_params)
+    # the healthy seeds are unaffected
+    for i in (0, 2):
+        assert _leaves_equal(jax.tree.map(lambda x: x[i], c_bad.state.policy_params),
+                             jax.tree.map(lambda x: x[i], c_ref.state.policy_params))
+    np.testing.assert_array_equal(m_ref.diverged_at, [-1, -1, -1])

@@ -68,12 +68,29 @@ class EvalMetrics(NamedTuple):
     critic_loss: Array  # mean over the last iteration's critic phase (NaN if none)
     actor_loss: Array  # mean over the last iteration's actor / BC phase
     bc_val_nll: Array
+    diverged_at: Array  # gradient step at which this seed diverged (and was frozen), -1 if it did not
 
 
 class Carry(NamedTuple):
     state: Any  # OfflineState, or bc.EarlyStoppingState for BC
     key: Array
     bc_steps: Array
+    diverged_at: Array  # -1 while the seed is healthy
+
+
+def all_finite(tree) -> Array:
+    """True iff every floating-point leaf of `tree` is finite."""
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.ones((), bool)
+
+
+def guard(old, new, diverged_at: Array, step: Array, ok: Array):
+    """Divergence guard of one seed: keep `new` if `ok` (its losses and parameters are finite) and the seed
+    is healthy, else freeze the seed at `old`, its last finite state, and record `step`, the first step of
+    the failed update."""
+    keep_old = (diverged_at >= 0) | ~ok
+    state = jax.tree.map(lambda n, o: jnp.where(keep_old, o, n), new, old)
+    return state, jnp.where((diverged_at < 0) & ~ok, step, diverged_at)
 
 
 class TrainProgram(NamedTuple):
@@ -175,22 +192,31 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
         es, _ = jax.lax.scan(bc_block_fn(dd), es, jax.random.split(k_run, bc.num_blocks(config.bc)))
         return es
 
-    def metrics(steps, params, key, critic_loss=nan, actor_loss=nan, val=nan):
+    def metrics(steps, params, key, critic_loss=nan, actor_loss=nan, val=nan, diverged=None):
         r_s, r_d = evaluate(params, key)
-        return EvalMetrics(jnp.asarray(steps, jnp.int32), r_s, r_d, critic_loss, actor_loss, val)
+        return EvalMetrics(jnp.asarray(steps, jnp.int32), r_s, r_d, critic_loss, actor_loss, val, diverged)
 
     if config.algorithm == "bc":
 
         def init(key, dd):
             k_init, k_eval, k_carry = jax.random.split(key, 3)
             es = bc.init_early_stopping(bc_alg.init(k_init))
-            return Carry(es, k_carry, jnp.zeros((), jnp.int32)), metrics(0, es.best_params, k_eval)
+            zero, healthy = jnp.zeros((), jnp.int32), jnp.full((), -1, jnp.int32)
+            return Carry(es, k_carry, zero, healthy), metrics(0, es.best_params, k_eval, diverged=healthy)
 
         def chunk(carry: Carry, dd):
             k_next, k_run, k_eval = jax.random.split(carry.key, 3)
-            es, vals = jax.lax.scan(bc_block_fn(dd), carry.state, jax.random.split(k_run, config.eval_every))
-            m = metrics(es.steps_taken, es.best_params, k_eval, val=es.best_val_nll)
-            return Carry(es, k_next, carry.bc_steps), m
+            block = bc_block_fn(dd)
+
+            def body(c, k):
+                es, div = c
+                new, val = block(es, k)
+                ok = all_finite(new.train.policy_params) & jnp.isfinite(val)
+                return guard(es, new, div, es.steps_taken, ok), val
+
+            (es, div), _ = jax.lax.scan(body, (carry.state, carry.diverged_at), jax.random.split(k_run, config.eval_every))
+            m = metrics(es.steps_taken, es.best_params, k_eval, val=es.best_val_nll, diverged=div)
+            return Carry(es, k_next, carry.bc_steps, div), m
 
     else:
 
@@ -201,18 +227,26 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
                 state, steps, val = alg.init(k_init, es.best_params), es.steps_taken, es.best_val_nll
             else:
                 state, steps, val = alg.init(k_init), jnp.zeros((), jnp.int32), nan
-            return Carry(state, k_carry, steps), metrics(steps, state.policy_params, k_eval, val=val)
+            healthy = jnp.full((), -1, jnp.int32)
+            return Carry(state, k_carry, steps, healthy), metrics(steps, state.policy_params, k_eval, val=val,
+                                                                  diverged=healthy)
 
         def chunk(carry: Carry, dd):
             k_next, k_run, k_eval = jax.random.split(carry.key, 3)
 
-            def body(s, k):
-                s, phase_losses = run_iteration(alg, s, k, dd, batch_size)
-                return s, jnp.stack(phase_losses)
+            def body(c, k):
+                s, div = c
+                new, phase_losses = run_iteration(alg, s, k, dd, batch_size)
+                losses = jnp.stack(phase_losses)
+                # A non-finite loss or parameter freezes this seed only; the other seeds go on.
+                ok = all_finite((new.policy_params, new.critic_params)) & jnp.all(jnp.isfinite(losses))
+                s, div = guard(s, new, div, carry.bc_steps + s.step, ok)
+                return (s, div), losses
 
-            state, ls = jax.lax.scan(body, carry.state, jax.random.split(k_run, config.eval_every))
-            m = metrics(carry.bc_steps + state.step, state.policy_params, k_eval, ls[-1, 0], ls[-1, -1])
-            return Carry(state, k_next, carry.bc_steps), m
+            (state, div), ls = jax.lax.scan(body, (carry.state, carry.diverged_at),
+                                            jax.random.split(k_run, config.eval_every))
+            m = metrics(carry.bc_steps + state.step, state.policy_params, k_eval, ls[-1, 0], ls[-1, -1], diverged=div)
+            return Carry(state, k_next, carry.bc_steps, div), m
 
     return TrainProgram(init, chunk, config.iterations // config.eval_every, d, norm, alg, config)
 

@@ -1,0 +1,97 @@
+"""Interruption: a run killed mid-way resumes from its checkpoint to the same result as an uninterrupted
+run; SIGTERM checkpoints and exits cleanly; outputs are never half-written."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from experiments.common import run
+from nail_jax import checkpoint
+from nail_jax.errors import NailError
+
+ARGS = ["--env=pointmass", "--num-seeds=2", "--num-demos=4", "--iterations=12", "--eval-every=1",
+        "--eval-episodes=2", "--episode-length=20", "--hidden", "16", "16", "--batch-size=16",
+        "--critic-steps=50", "--actor-steps=600", "--bc-max-steps=100", "--bc-patience=2"]
+
+
+def _chunks_done(path):
+    try:
+        from flax import serialization
+        with open(path, "rb") as f:
+            return serialization.msgpack_restore(f.read())["extra"]["chunks_done"]
+    except Exception:
+        return 0
+
+
+def _start(out):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen([sys.executable, "-m", "experiments.onail", f"--output-dir={out}"] + ARGS,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def _wait_for_checkpoint(proc, path, at_least, timeout=240):
+    t0 = time.time()
+    while _chunks_done(path) < at_least:
+        assert proc.poll() is None, proc.communicate()
+        assert time.time() - t0 < timeout
+        time.sleep(0.2)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "run"
+    assert run("onail", "", [f"--output-dir={out}"] + ARGS) == 0
+    return out
+
+
+def _same_results(a, b):
+    ra = (a / "metrics.csv").read_text()
+    rb = (b / "metrics.csv").read_text()
+    assert ra == rb
+    assert (a / "policy.msgpack").read_bytes() == (b / "policy.msgpack").read_bytes()
+
+
+@pytest.mark.slow
+def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, reference):
+    out = tmp_path / "run"
+    proc = _start(out)
+    _wait_for_checkpoint(proc, out / "checkpoint.msgpack", 2)
+    proc.kill()  # SIGKILL: no chance to clean up
+    proc.wait()
+    assert not (out / "summary.json").exists() and _chunks_done(out / "checkpoint.msgpack") < 12
+    assert run("onail", "", ["--resume", str(out)]) == 0
+    _same_results(reference, out)
+    assert json.loads((out / "summary.json").read_text())["num_seeds"] == 2
+
+
+@pytest.mark.slow
+def test_sigterm_checkpoints_and_exits_cleanly(tmp_path, reference):
+    out = tmp_path / "run"
+    proc = _start(out)
+    _wait_for_checkpoint(proc, out / "checkpoint.msgpack", 1)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "--resume" in err and not (out / "summary.json").exists()
+    assert run("onail", "", ["--resume", str(out)]) == 0
+    _same_results(reference, out)
+
+
+def test_checkpoint_errors(tmp_path):
+    import jax.numpy as jnp
+
+    with pytest.raises(NailError, match="no file"):
+        checkpoint.load(str(tmp_path / "none.msgpack"), {})
+    checkpoint.save(str(tmp_path / "c.msgpack"), {"w": jnp.ones(3)})
+    blob = (tmp_path / "c.msgpack").read_bytes()
+    (tmp_path / "t.msgpack").write_bytes(blob[:-5])
+    with pytest.raises(NailError, match="truncated"):
+        checkpoint.load(str(tmp_path / "t.msgpack"), {"w": jnp.ones(3)})
+    with pytest.raises(NailError, match="expected shape"):
+        checkpoint.load(str(tmp_path / "c.msgpack"), {"w": jnp.ones(4)})
+    assert run("onail", "", ["--resume", str(tmp_path / "nowhere")]) == 2
