@@ -15,7 +15,6 @@ This is a measurement, never a test: it asserts nothing about speed.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time

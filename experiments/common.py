@@ -17,7 +17,6 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import nail_jax as nj
@@ -187,7 +186,7 @@ def _run(algorithm: str, args, argv) -> int:
 
     ds_all, env_name = resolve_dataset(args)
     env = nj.envs.make_env(env_name, args.backend)
-    nj.data.validate(ds_all, env.observation_size, env.action_size, name=args.env)
+    nj.data.validate(ds_all, env.observation_size, env.action_size, name=os.path.basename(args.env))
     if args.num_seeds < 1:
         raise nj.ConfigError(f"num_seeds: expected a positive integer, found {args.num_seeds}. Fix: pass --num-seeds >= 1")
     ds = ds_all if args.num_demos is None else nj.data.select_trajectories(ds_all, args.num_demos, args.seed)

@@ -1,6 +1,5 @@
 """Tiny end-to-end runs of each offline CLI on the CPU, and the CLI's error messages."""
 import json
-import os
 import subprocess
 import sys
 
@@ -107,7 +106,7 @@ def test_offline_benchmark_tiny_mode_writes_its_table(tmp_path, capsys):
     from benchmarks.offline_throughput import main
 
     out = tmp_path / "bench.json"
-    results = main(["--tiny", "--algorithms", "onail", "bc", "--seeds", "1", "2", "--out", str(out)])
+    main(["--tiny", "--algorithms", "onail", "bc", "--seeds", "1", "2", "--out", str(out)])
     saved = json.loads(out.read_text())
     modes = {(r["algorithm"], r["seeds"], r["mode"]) for r in saved["rows"]}
     assert ("onail", 2, "fused") in modes and ("onail", 2, "loop") in modes and ("bc", 2, "sequential") in modes

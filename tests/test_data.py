@@ -1,5 +1,4 @@
 """Loaders on small synthetic files, splits, selection, normalisation and the error messages."""
-import json
 import os
 
 import numpy as np

@@ -269,3 +269,15 @@ def test_planted_diverging_seed_is_frozen_and_others_continue(pointmass):
         assert _leaves_equal(jax.tree.map(lambda x: x[i], c_bad.state.policy_params),
                              jax.tree.map(lambda x: x[i], c_ref.state.policy_params))
     np.testing.assert_array_equal(m_ref.diverged_at, [-1, -1, -1])
+
+
+def test_same_seed_same_device_is_bit_identical(pointmass):
+    ds, env = pointmass
+    cfg = _tiny_config("onail")
+    _, m1 = jax.jit(nj.make_train(cfg, ds, env))(jax.random.key(7))
+    jax.clear_caches()  # a fresh compilation, as a new process would do
+    _, m2 = jax.jit(nj.make_train(cfg, ds, env))(jax.random.key(7))
+    for a, b in zip(m1, m2):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    _, m3 = jax.jit(nj.make_train(cfg, ds, env))(jax.random.key(8))
+    assert not np.array_equal(np.asarray(m1.stochastic_return), np.asarray(m3.stochastic_return))

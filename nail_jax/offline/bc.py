@@ -11,7 +11,7 @@ import optax
 from flax import struct
 
 from nail_jax import distributions, losses, networks
-from nail_jax.offline.common import Algorithm, Batch, OfflineState, Phase, hidden_tuple, init_networks, policy_gradient_step
+from nail_jax.offline.common import Algorithm, OfflineState, Phase, hidden_tuple, init_networks, policy_gradient_step
 
 
 @dataclasses.dataclass(frozen=True)

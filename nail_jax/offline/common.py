@@ -209,3 +209,11 @@ def check_batch(batch: Batch, obs_dim: int, act_dim: int) -> None:
 
 def hidden_tuple(hidden: Sequence[int]) -> tuple[int, ...]:
     return tuple(int(h) for h in hidden)
+
+
+def actor_critic(config, act_dim: int):
+    """The policy, Q critic and their Adam optimisers that ONAIL and ValueDice share (config fields
+    `hidden`, `actor_lr`, `critic_lr`)."""
+    hidden = hidden_tuple(config.hidden)
+    return (networks.TanhGaussianPolicy(act_dim, hidden), networks.QCritic(hidden),
+            optax.adam(config.actor_lr), optax.adam(config.critic_lr))

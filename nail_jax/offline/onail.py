@@ -4,11 +4,10 @@ from __future__ import annotations
 import dataclasses
 
 import jax
-import optax
 
-from nail_jax import distributions, losses, networks
+from nail_jax import distributions, losses
 from nail_jax.errors import ConfigError, describe
-from nail_jax.offline.common import (Algorithm, OfflineState, Phase, hidden_tuple, init_networks,
+from nail_jax.offline.common import (Algorithm, OfflineState, Phase, actor_critic, init_networks,
                                      make_dv_critic_step, policy_gradient_step, sample_actions)
 
 
@@ -31,10 +30,7 @@ class ONAILConfig:
 def make_algorithm(config: ONAILConfig, obs_dim: int, act_dim: int) -> Algorithm:
     if config.kl not in ("analytic", "sampled"):
         raise ConfigError(describe("kl", "'analytic' or 'sampled'", repr(config.kl), "pass kl='analytic'"))
-    hidden = hidden_tuple(config.hidden)
-    policy = networks.TanhGaussianPolicy(act_dim, hidden)
-    critic = networks.QCritic(hidden)
-    policy_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
+    policy, critic, policy_opt, critic_opt = actor_critic(config, act_dim)
 
     def init(key, policy_params=None) -> OfflineState:
         state = init_networks(policy, critic, policy_opt, critic_opt, obs_dim, act_dim, key, policy_params)

@@ -12,7 +12,6 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from nail_jax import data as data_lib
 from nail_jax import envs as envs_lib

@@ -4,10 +4,9 @@ from __future__ import annotations
 import dataclasses
 
 import jax
-import optax
 
-from nail_jax import losses, networks
-from nail_jax.offline.common import (Algorithm, OfflineState, Phase, dv_terms, hidden_tuple, init_networks,
+from nail_jax import losses
+from nail_jax.offline.common import (Algorithm, OfflineState, Phase, actor_critic, dv_terms, init_networks,
                                      make_dv_critic_step, not_terminated, policy_gradient_step)
 
 
@@ -28,10 +27,7 @@ class ValueDiceConfig:
 
 
 def make_algorithm(config: ValueDiceConfig, obs_dim: int, act_dim: int) -> Algorithm:
-    hidden = hidden_tuple(config.hidden)
-    policy = networks.TanhGaussianPolicy(act_dim, hidden)
-    critic = networks.QCritic(hidden)
-    policy_opt, critic_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
+    policy, critic, policy_opt, critic_opt = actor_critic(config, act_dim)
 
     def init(key, policy_params=None) -> OfflineState:
         return init_networks(policy, critic, policy_opt, critic_opt, obs_dim, act_dim, key, policy_params)
