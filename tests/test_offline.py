@@ -46,6 +46,10 @@ def test_readme_snippet():
     assert mean.shape == (8, 3)
     a = alg.act(state.policy_params, batch.obs, jax.random.key(0))
     assert a.shape == (8, 3) and jnp.all(jnp.abs(a) <= 1)
+    # and on the state itself, as flax's TrainState carries apply_fn
+    np.testing.assert_allclose(state.policy_apply(state.policy_params, batch.obs)[0], mean)
+    np.testing.assert_allclose(state.act(batch.obs, deterministic=True), jnp.tanh(mean), rtol=1e-6)
+    assert state.act(batch.obs, jax.random.key(0)).shape == (8, 3)
 
 
 SNIPPET = """

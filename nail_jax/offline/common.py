@@ -42,6 +42,16 @@ class OfflineState:
     critic_params: Any = None
     critic_opt_state: Any = None
     pi_tilde_params: Any = None  # the frozen reference policy pi~ (ONAIL)
+    # The policy network's pure apply(params, obs) -> (mean, log_std); static, like flax's TrainState.apply_fn.
+    policy_apply: Callable = struct.field(pytree_node=False, default=None)
+
+    def act(self, obs: Array, key: Array | None = None, deterministic: bool = False) -> Array:
+        """An action in [-1, 1]^A of the current policy at (normalised) observations obs [..., S]:
+        a reparameterised sample, or tanh(mean) when `deterministic` (or no key is given)."""
+        mean, log_std = self.policy_apply(self.policy_params, obs)
+        if deterministic or key is None:
+            return distributions.mode(mean)
+        return distributions.sample(key, mean, log_std)[0]
 
 
 class Phase(NamedTuple):
@@ -190,6 +200,7 @@ def init_networks(policy, critic, policy_opt, critic_opt, obs_dim, act_dim, key,
         policy_params = policy.init(k_pi, obs)
     critic_params = critic.init(k_q, obs, act) if critic is not None else None
     return OfflineState(
+        policy_apply=policy.apply,
         step=jnp.zeros((), jnp.int32),
         policy_params=policy_params,
         policy_opt_state=policy_opt.init(policy_params),
@@ -199,7 +210,9 @@ def init_networks(policy, critic, policy_opt, critic_opt, obs_dim, act_dim, key,
 
 
 def check_batch(batch: Batch, obs_dim: int, act_dim: int) -> None:
+    """Shapes [B, S], [B, A], [B, S], [B0, S] and floating dtypes, checked at trace time."""
     chex.assert_rank([batch.obs, batch.action, batch.next_obs, batch.init_obs], 2)
+    chex.assert_type([batch.obs, batch.action, batch.next_obs, batch.init_obs], float)
     chex.assert_equal_shape([batch.obs, batch.next_obs])
     chex.assert_axis_dimension(batch.obs, 1, obs_dim)
     chex.assert_axis_dimension(batch.init_obs, 1, obs_dim)
