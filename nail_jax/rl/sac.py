@@ -1,0 +1,151 @@
+"""Soft actor-critic (Haarnoja et al. 2018) as pure functions over a pytree state, vmappable over seeds.
+
+It maximises E[sum_t gamma^t (r_t - alpha log pi(a_t|s_t))]. The reward may be the environment's or a
+function `reward_fn(transition, aux)` of a stored transition and an auxiliary pytree (e.g. a frozen
+discriminator), evaluated when a minibatch is sampled; with `fixed_alpha=1` this is exactly the
+entropy-regularised problem that NAIL's policy step solves (Eq. lb_objective).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from nail_jax import distributions, networks
+from nail_jax.rl import replay
+from nail_jax.rl.vec_env import Transition, VecEnvState, make_vec_env
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    num_envs: int = 16
+    episode_length: int = 1000
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    updates_per_iteration: int = 16  # gradient steps per vectorised env step (UTD 1 with 16 envs)
+    gamma: float = 0.99
+    tau: float = 0.005
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    alpha_lr: float = 3e-4
+    hidden: tuple = (256, 256)
+    init_alpha: float = 1.0
+    fixed_alpha: float | None = None  # None: tune alpha towards target_entropy
+    target_entropy: float | None = None  # None: -act_dim
+    reward_scale: float = 1.0
+    log_std_max: float = 2.0
+
+
+@struct.dataclass
+class SACState:
+    policy_params: Any
+    policy_opt: Any
+    q_params: Any  # two critics, stacked on a leading axis
+    q_opt: Any
+    target_q_params: Any
+    log_alpha: Array
+    alpha_opt: Any
+    buffer: replay.ReplayBuffer
+    env: VecEnvState
+    key: Array
+    env_steps: Array
+
+
+class SAC(NamedTuple):
+    config: SACConfig
+    policy: networks.TanhGaussianPolicy
+    init: Callable[[Array], SACState]
+    collect: Callable[..., tuple[SACState, Transition]]
+    update: Callable[[SACState, Any], tuple[SACState, dict]]
+
+
+def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Array] | None = None) -> SAC:
+    obs_dim, act_dim = env.observation_size, env.action_size
+    policy = networks.TanhGaussianPolicy(act_dim, tuple(config.hidden), log_std_max=config.log_std_max)
+    critic = networks.QCritic(tuple(config.hidden))
+    pi_opt, q_opt, a_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr), optax.adam(config.alpha_lr)
+    target_entropy = -float(act_dim) if config.target_entropy is None else config.target_entropy
+    vec_reset, vec_step = make_vec_env(env, config.num_envs, config.episode_length)
+    q_apply = jax.vmap(critic.apply, in_axes=(0, None, None))  # both critics at once: [2, B]
+    capacity = max(config.num_envs, config.buffer_size // config.num_envs * config.num_envs)
+
+    def init(key: Array) -> SACState:
+        k_pi, k_q, k_env, k_next = jax.random.split(key, 4)
+        obs, act = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
+        pp = policy.init(k_pi, obs)
+        qp = jax.vmap(lambda k: critic.init(k, obs, act))(jax.random.split(k_q, 2))
+        log_alpha = jnp.log(jnp.asarray(config.init_alpha if config.fixed_alpha is None else config.fixed_alpha))
+        example = Transition(jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)), jnp.zeros(1), jnp.zeros((1, obs_dim)),
+                             jnp.zeros(1, bool), jnp.zeros(1, bool))
+        return SACState(pp, pi_opt.init(pp), qp, q_opt.init(qp), qp, log_alpha, a_opt.init(log_alpha),
+                        replay.init(example, capacity), vec_reset(k_env), k_next, jnp.zeros((), jnp.int32))
+
+    def collect(state: SACState, random_actions: bool = False) -> tuple[SACState, Transition]:
+        """One step of every environment (uniform random actions while warming up), stored in the buffer."""
+        k_act, k_next = jax.random.split(state.key)
+        obs = state.env.env_state.obs
+        if random_actions:
+            actions = jax.random.uniform(k_act, (config.num_envs, act_dim), minval=-1.0, maxval=1.0)
+        else:
+            actions = distributions.sample(k_act, *policy.apply(state.policy_params, obs))[0]
+        env, trans = vec_step(state.env, actions)
+        return state.replace(env=env, buffer=replay.add(state.buffer, trans), key=k_next,
+                             env_steps=state.env_steps + config.num_envs), trans
+
+    def one_update(state: SACState, key: Array, aux):
+        k_batch, k_next, k_pi = jax.random.split(key, 3)
+        b: Transition = replay.sample(state.buffer, k_batch, config.batch_size)
+        reward = b.reward if reward_fn is None else reward_fn(b, aux)
+        reward = config.reward_scale * reward
+        alpha = jnp.exp(state.log_alpha)
+
+        # critic: r + gamma (1 - terminated) (min Q'(s', a') - alpha log pi(a'|s')), a' ~ pi
+        a_next, _, logp_next = distributions.sample(k_next, *policy.apply(state.policy_params, b.next_obs))
+        q_next = jnp.min(q_apply(state.target_q_params, b.next_obs, a_next), axis=0)
+        target = reward + config.gamma * (1.0 - b.terminated.astype(jnp.float32)) * (q_next - alpha * logp_next)
+        target = jax.lax.stop_gradient(target)
+
+        def q_loss(qp):
+            q = q_apply(qp, b.obs, b.action)
+            return jnp.mean((q - target[None]) ** 2)
+
+        ql, qg = jax.value_and_grad(q_loss)(state.q_params)
+        upd, q_opt_state = q_opt.update(qg, state.q_opt, state.q_params)
+        q_params = optax.apply_updates(state.q_params, upd)
+
+        def pi_loss(pp):
+            a, _, logp = distributions.sample(k_pi, *policy.apply(pp, b.obs))
+            q = jnp.min(q_apply(q_params, b.obs, a), axis=0)
+            return jnp.mean(alpha * logp - q), logp
+
+        (pl, logp), pg = jax.value_and_grad(pi_loss, has_aux=True)(state.policy_params)
+        upd, pi_opt_state = pi_opt.update(pg, state.policy_opt, state.policy_params)
+        policy_params = optax.apply_updates(state.policy_params, upd)
+
+        log_alpha, alpha_opt_state = state.log_alpha, state.alpha_opt
+        if config.fixed_alpha is None:
+            entropy_gap = jax.lax.stop_gradient(jnp.mean(logp) + target_entropy)
+            ag = -entropy_gap  # d/dlog_alpha of -log_alpha * (log pi + target_entropy)
+            upd, alpha_opt_state = a_opt.update(ag, state.alpha_opt, state.log_alpha)
+            log_alpha = optax.apply_updates(state.log_alpha, upd)
+
+        target_q = optax.incremental_update(q_params, state.target_q_params, config.tau)
+        new = state.replace(policy_params=policy_params, policy_opt=pi_opt_state, q_params=q_params, q_opt=q_opt_state,
+                            target_q_params=target_q, log_alpha=log_alpha, alpha_opt=alpha_opt_state)
+        return new, {"q_loss": ql, "pi_loss": pl, "alpha": alpha, "entropy": -jnp.mean(logp)}
+
+    def update(state: SACState, aux=None) -> tuple[SACState, dict]:
+        """`updates_per_iteration` gradient steps on minibatches from the buffer; mean metrics."""
+        k_upd, k_next = jax.random.split(state.key)
+        state = state.replace(key=k_next)
+        state, ms = jax.lax.scan(lambda s, k: one_update(s, k, aux), state,
+                                 jax.random.split(k_upd, config.updates_per_iteration))
+        return state, jax.tree.map(jnp.mean, ms)
+
+    return SAC(config, policy, init, collect, update)

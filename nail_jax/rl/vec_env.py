@@ -1,0 +1,65 @@
+"""N environments stepped together with auto-reset, keeping what auto-reset usually destroys.
+
+Brax's AutoResetWrapper overwrites `obs` with the reset observation when an episode ends, so the true
+s' of the last step is lost; and its `done` merges termination with the time limit. Here each step
+returns a `Transition` whose `next_obs` is the real next state, with `terminated` (the MDP ended: no
+bootstrap) apart from `truncated` (the time limit: bootstrap from next_obs).
+"""
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+Array = jax.Array
+
+
+class Transition(NamedTuple):
+    obs: Array  # [N, S]
+    action: Array  # [N, A]
+    reward: Array  # [N]
+    next_obs: Array  # [N, S], the true next state, also at episode ends
+    terminated: Array  # [N] bool
+    truncated: Array  # [N] bool
+
+
+@struct.dataclass
+class VecEnvState:
+    env_state: Any  # batched environment state [N, ...]
+    t: Array  # [N] steps into the current episode
+    episode_return: Array  # [N] return so far of the current episode
+    last_return: Array  # [N] return of each env's last finished episode (NaN before one finished)
+    key: Array
+
+
+def make_vec_env(env, num_envs: int, episode_length: int):
+    """(reset(key) -> VecEnvState, step(vstate, actions [N, A]) -> (vstate, Transition)), both pure."""
+
+    def reset(key: Array) -> VecEnvState:
+        k_env, k_next = jax.random.split(key)
+        states = jax.vmap(env.reset)(jax.random.split(k_env, num_envs))
+        zeros = jnp.zeros(num_envs)
+        return VecEnvState(states, jnp.zeros(num_envs, jnp.int32), zeros, jnp.full(num_envs, jnp.nan), k_next)
+
+    def step(vs: VecEnvState, actions: Array) -> tuple[VecEnvState, Transition]:
+        nxt = jax.vmap(env.step)(vs.env_state, actions)
+        t = vs.t + 1
+        terminated = nxt.done > 0
+        truncated = (t >= episode_length) & ~terminated
+        end = terminated | truncated
+        k_reset, k_next = jax.random.split(vs.key)
+        fresh = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
+
+        def pick(a, b):
+            mask = end.reshape(end.shape + (1,) * (a.ndim - 1))
+            return jnp.where(mask, a, b)
+
+        env_state = jax.tree.map(pick, fresh, nxt)
+        ret = vs.episode_return + nxt.reward
+        trans = Transition(vs.env_state.obs, actions, nxt.reward, nxt.obs, terminated, truncated)
+        return VecEnvState(env_state, jnp.where(end, 0, t), jnp.where(end, 0.0, ret),
+                           jnp.where(end, ret, vs.last_return), k_next), trans
+
+    return reset, step

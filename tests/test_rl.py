@@ -1,0 +1,117 @@
+"""The vectorised env loop (true terminal observations, terminated vs truncated), the replay buffer, and SAC."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+import nail_jax as nj
+from nail_jax.rl import replay
+from nail_jax.rl.sac import SACConfig, make_sac
+from nail_jax.rl.vec_env import Transition, make_vec_env
+
+
+@struct.dataclass
+class _S:
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array
+
+
+class CounterEnv:
+    """obs = (t + offset,); terminates when t reaches `end` (if given). Reset offset differs per key."""
+
+    observation_size, action_size = 1, 1
+
+    def __init__(self, end=None):
+        self.end = end
+
+    def reset(self, key):
+        return _S(jnp.array([100.0]), jnp.zeros(()), jnp.zeros(()))
+
+    def step(self, s, a):
+        t = s.obs[0] + 1.0
+        done = jnp.zeros(()) if self.end is None else (t - 100.0 >= self.end).astype(jnp.float32)
+        return _S(jnp.array([t]), jnp.ones(()), done)
+
+
+def _run(env, episode_length, steps, n=2):
+    reset, step = make_vec_env(env, n, episode_length)
+    vs = reset(jax.random.key(0))
+    out = []
+    for _ in range(steps):
+        vs, tr = jax.jit(step)(vs, jnp.zeros((n, 1)))
+        out.append(tr)
+    return vs, jax.tree.map(lambda *x: np.stack(x), *out)
+
+
+def test_terminal_observation_is_kept_and_termination_is_not_truncation():
+    vs, tr = _run(CounterEnv(end=3), episode_length=10, steps=5)
+    # steps 1..3 of the first episode, then a reset: next_obs at the terminal step is the real s' = 103,
+    # and the next transition starts from the reset observation 100.
+    np.testing.assert_array_equal(tr.next_obs[:, 0, 0], [101, 102, 103, 101, 102])
+    np.testing.assert_array_equal(tr.obs[:, 0, 0], [100, 101, 102, 100, 101])
+    np.testing.assert_array_equal(tr.terminated[:, 0], [0, 0, 1, 0, 0])
+    assert not tr.truncated.any()
+    np.testing.assert_allclose(vs.last_return, [3.0, 3.0])
+
+
+def test_time_limit_is_truncation():
+    vs, tr = _run(CounterEnv(end=None), episode_length=2, steps=4)
+    np.testing.assert_array_equal(tr.truncated[:, 0], [0, 1, 0, 1])
+    assert not tr.terminated.any()
+    np.testing.assert_array_equal(tr.next_obs[:, 0, 0], [101, 102, 101, 102])
+
+
+def test_replay_buffer_wraps_around_and_samples_written_rows():
+    ex = {"x": jnp.zeros((2, 3))}
+    buf = replay.init(ex, 6)
+    for i in range(4):
+        buf = replay.add(buf, {"x": jnp.full((2, 3), float(i + 1))})
+    assert int(buf.size) == 6 and int(buf.ptr) == 2
+    np.testing.assert_array_equal(buf.data["x"][:, 0], [4, 4, 2, 2, 3, 3])
+    s = replay.sample(buf, jax.random.key(0), 100)
+    assert set(np.unique(s["x"][:, 0])) <= {2.0, 3.0, 4.0}
+    small = replay.add(replay.init(ex, 6), {"x": jnp.full((2, 3), 7.0)})
+    assert set(np.unique(replay.sample(small, jax.random.key(1), 50)["x"])) == {7.0}
+
+
+def test_sac_learns_pointmass():
+    env = nj.envs.make_env("pointmass")
+    cfg = SACConfig(num_envs=8, episode_length=100, batch_size=128, buffer_size=20_000, updates_per_iteration=8,
+                    hidden=(32, 32))
+    sac = make_sac(cfg, env)
+
+    def train(key):
+        s = sac.init(key)
+        s, _ = jax.lax.scan(lambda s, _: (sac.collect(s, True)[0], None), s, None, length=50)
+
+        def it(s, _):
+            s, _ = sac.collect(s)
+            return sac.update(s)
+
+        s, m = jax.lax.scan(it, s, None, length=1200)
+        ev = nj.envs.evaluate(env, sac.policy.apply, s.policy_params, nj.Normalizer.identity(4), jax.random.key(1),
+                              8, 100)
+        return ev.deterministic_return, m
+
+    ret, m = jax.jit(train)(jax.random.key(0))
+    random_return = nj.load_demos("pointmass").metadata["random_return"]  # about -117
+    assert ret > -25.0 > random_return, ret
+    assert m["alpha"][-1] < m["alpha"][0]  # the temperature adapts towards the target entropy
+
+
+def test_sac_with_custom_reward_and_fixed_alpha():
+    env = nj.envs.make_env("pointmass")
+    cfg = SACConfig(num_envs=2, episode_length=10, batch_size=8, buffer_size=40, updates_per_iteration=2,
+                    hidden=(8,), fixed_alpha=1.0)
+    seen = {}
+
+    def reward_fn(b: Transition, aux):
+        seen["called"] = True
+        return aux * jnp.ones_like(b.reward)
+
+    sac = make_sac(cfg, env, reward_fn)
+    s = sac.init(jax.random.key(0))
+    s, _ = sac.collect(s, True)
+    s, m = jax.jit(sac.update)(s, jnp.float32(2.0))
+    assert seen and float(m["alpha"]) == 1.0 and float(jnp.exp(s.log_alpha)) == 1.0
