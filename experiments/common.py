@@ -70,6 +70,14 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="base seed: selects demos and derives the per-seed keys")
     p.add_argument("--output-dir", default=None, help="run folder (default runs/<algorithm>-<env>)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run in --output-dir")
+    p.add_argument("--devices", type=int, default=None,
+                   help="devices to shard the seeds over (default: all local devices that divide --num-seeds)")
+    p.add_argument("--distributed", action="store_true",
+                   help="call jax.distributed.initialize() first, for one run over several hosts (arguments are "
+                        "detected on Slurm, Open MPI and TPU; elsewhere pass the three flags below)")
+    p.add_argument("--coordinator-address", default=None, help="host:port of process 0, with --distributed")
+    p.add_argument("--num-processes", type=int, default=None, help="number of processes, with --distributed")
+    p.add_argument("--process-id", type=int, default=None, help="this process's index, with --distributed")
     p.add_argument("--resume", metavar="DIR", default=None,
                    help="continue the run in DIR from its last checkpoint, with the flags it was started with")
     return p
@@ -183,7 +191,11 @@ def _run(algorithm: str, args, argv) -> int:
     from tqdm import tqdm
 
     from nail_jax import checkpoint
+    from nail_jax import sharding as sh
 
+    if args.distributed:
+        jax.distributed.initialize(args.coordinator_address, args.num_processes, args.process_id)
+    is_main = jax.process_index() == 0
     ds_all, env_name = resolve_dataset(args)
     env = nj.envs.make_env(env_name, args.backend)
     nj.data.validate(ds_all, env.observation_size, env.action_size, name=os.path.basename(args.env))
@@ -197,38 +209,49 @@ def _run(algorithm: str, args, argv) -> int:
         prepare_output_dir(out, args.overwrite)
 
     program = nj.make_program(config, ds, env)
-    keys = jax.random.split(jax.random.key(args.seed), args.num_seeds)
-    device = device_name()
+    mesh = sh.seed_mesh(sh.choose_devices(args.num_seeds, args.devices))
+    n_dev = mesh.devices.size
+    keys = sh.shard_seeds(jax.random.split(jax.random.key(args.seed), args.num_seeds), mesh)
+    data = sh.replicate(program.data, mesh)
+    device = device_name() + (f" x{n_dev}" if n_dev > 1 else "")
     command = "python -m experiments." + algorithm + " " + " ".join(shlex.quote(a) for a in argv)
     if not args.resume:
         nio.atomic_write_json(os.path.join(out, "config.json"), {
             "algorithm": algorithm, "env": env_name, "dataset": args.env, "num_seeds": args.num_seeds,
             "num_demos": ds.num_trajectories, "seed": args.seed, "backend": args.backend, "device": device,
+            "num_devices": n_dev,
             "command": command, "argv": argv, "train_config": dataclasses.asdict(config)})
     print(f"{algorithm} on {env_name}: {ds.num_trajectories} demos, {len(ds)} transitions, "
-          f"{args.num_seeds} seeds, device {device}")
+          f"{args.num_seeds} seeds, device {device}" + (f" (seeds sharded over {n_dev} devices)" if n_dev > 1 else ""))
 
-    init_fn = jax.jit(jax.vmap(program.init, in_axes=(0, None)))
-    chunk_fn = jax.jit(jax.vmap(program.chunk, in_axes=(0, None)), donate_argnums=0)
+    # Every output (carry and metrics) has the seed axis first, so it stays split over the devices.
+    seed_sharding = sh.seed_sharding(mesh)
+    init_fn = jax.jit(jax.vmap(program.init, in_axes=(0, None)), out_shardings=seed_sharding)
+    chunk_fn = jax.jit(jax.vmap(program.chunk, in_axes=(0, None)), donate_argnums=0, out_shardings=seed_sharding)
     t0 = time.perf_counter()
-    init_c = init_fn.lower(keys, program.data).compile()
-    carry_shape = jax.eval_shape(init_fn, keys, program.data)[0]
-    chunk_c = chunk_fn.lower(carry_shape, program.data).compile()
+    init_c = init_fn.lower(keys, data).compile()
+    carry_shape = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=seed_sharding),
+                               jax.eval_shape(init_fn, keys, data)[0])
+    chunk_c = chunk_fn.lower(carry_shape, data).compile()
     compile_s = time.perf_counter() - t0
     print(f"compiled in {compile_s:.1f} s")
 
     t0 = time.perf_counter()
     if args.resume:
         carry, extra = checkpoint.load(ckpt_path, carry_shape)
+        carry = sh.shard_seeds(carry, mesh)
         history = [nj.offline.train.EvalMetrics(**{k: np.asarray(v) for k, v in h.items()}) for h in extra["history"]]
         done, prior_wall = int(extra["chunks_done"]), float(extra["wall_time_s"])
         print(f"resuming from evaluation {done}/{program.num_chunks} in {out}")
     else:
-        carry, m0 = init_c(keys, program.data)
-        history, done, prior_wall = [jax.device_get(m0)], 0, 0.0
+        carry, m0 = init_c(keys, data)
+        history, done, prior_wall = [sh.to_host(m0)], 0, 0.0
 
     def save_checkpoint(n_done):
-        checkpoint.save(ckpt_path, carry, {
+        host_carry = sh.to_host(carry)
+        if not is_main:
+            return
+        checkpoint.save(ckpt_path, host_carry, {
             "chunks_done": n_done, "wall_time_s": prior_wall + time.perf_counter() - t0,
             "history": [{k: np.asarray(v) for k, v in h._asdict().items()} for h in history]})
 
@@ -236,8 +259,8 @@ def _run(algorithm: str, args, argv) -> int:
     try:
         with tqdm(total=program.num_chunks, initial=done, desc=algorithm, unit="eval", dynamic_ncols=True) as bar:
             for i in range(done, program.num_chunks):
-                carry, m = chunk_c(carry, program.data)
-                m = jax.device_get(m)  # the only host transfer: one small record per evaluation
+                carry, m = chunk_c(carry, data)
+                m = sh.to_host(m)  # the only host transfer: one small record per evaluation
                 history.append(m)
                 save_checkpoint(i + 1)
                 bar.set_postfix(ret=f"{np.nanmean(m.stochastic_return):.1f}")
@@ -253,7 +276,9 @@ def _run(algorithm: str, args, argv) -> int:
     wall_s = prior_wall + time.perf_counter() - t0
 
     metrics = jax.tree.map(lambda *xs: np.stack(xs, axis=1), *history)  # [seeds, evals]
-    write_outputs(out, algorithm, env_name, args, ds, program, carry, metrics, wall_s, compile_s, device)
+    carry = sh.to_host(carry)
+    if is_main:
+        write_outputs(out, algorithm, env_name, args, ds, program, carry, metrics, wall_s, compile_s, device)
     return 0
 
 
