@@ -115,3 +115,14 @@ def test_sac_with_custom_reward_and_fixed_alpha():
     s, _ = sac.collect(s, True)
     s, m = jax.jit(sac.update)(s, jnp.float32(2.0))
     assert seen and float(m["alpha"]) == 1.0 and float(jnp.exp(s.log_alpha)) == 1.0
+
+
+def test_sac_state_types_are_stable_across_iterations():
+    """A weakly typed leaf in the initial state would make every jitted loop compile twice."""
+    env = nj.envs.make_env("pointmass")
+    sac = make_sac(SACConfig(num_envs=1, episode_length=10, batch_size=4, buffer_size=20, updates_per_iteration=1,
+                             hidden=(4,)), env)
+    s0 = sac.init(jax.random.key(0))
+    s1, _ = sac.update(sac.collect(s0)[0])
+    sig = lambda s: [(x.shape, x.dtype, getattr(x, "weak_type", False)) for x in jax.tree.leaves(s)]
+    assert sig(s0) == sig(s1)

@@ -160,10 +160,7 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
     if config.iterations % config.eval_every:
         raise ConfigError(describe("eval_every", f"a divisor of iterations={config.iterations}", config.eval_every,
                                    "choose iterations as a multiple of eval_every"))
-    if env is not None:
-        data_lib.validate(dataset, env.observation_size, env.action_size)
-    else:
-        data_lib.validate(dataset)
+    data_lib.validate(dataset, getattr(env, "observation_size", None), getattr(env, "action_size", None))
     d, norm = prepare_data(config, dataset)
     obs_dim, act_dim = dataset.obs_dim, dataset.act_dim
     batch_size = algo_config.batch_size

@@ -80,7 +80,8 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
         obs, act = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
         pp = policy.init(k_pi, obs)
         qp = jax.vmap(lambda k: critic.init(k, obs, act))(jax.random.split(k_q, 2))
-        log_alpha = jnp.log(jnp.asarray(config.init_alpha if config.fixed_alpha is None else config.fixed_alpha))
+        alpha0 = config.init_alpha if config.fixed_alpha is None else config.fixed_alpha
+        log_alpha = jnp.log(jnp.asarray(alpha0, jnp.float32))  # strongly typed: a weak type would retrace
         example = Transition(jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)), jnp.zeros(1), jnp.zeros((1, obs_dim)),
                              jnp.zeros(1, bool), jnp.zeros(1, bool))
         return SACState(pp, pi_opt.init(pp), qp, q_opt.init(qp), qp, log_alpha, a_opt.init(log_alpha),

@@ -41,7 +41,7 @@ def make_vec_env(env, num_envs: int, episode_length: int):
         k_env, k_next = jax.random.split(key)
         states = jax.vmap(env.reset)(jax.random.split(k_env, num_envs))
         zeros = jnp.zeros(num_envs)
-        return VecEnvState(states, jnp.zeros(num_envs, jnp.int32), zeros, jnp.full(num_envs, jnp.nan), k_next)
+        return VecEnvState(states, jnp.zeros(num_envs, jnp.int32), zeros, jnp.full(num_envs, jnp.nan, jnp.float32), k_next)
 
     def step(vs: VecEnvState, actions: Array) -> tuple[VecEnvState, Transition]:
         nxt = jax.vmap(env.step)(vs.env_state, actions)
