@@ -74,7 +74,8 @@ def load_policy(path: str, seed_index: int | None = None) -> Callable:
     n_seeds = meta.get("num_seeds")
     if n_seeds is not None:
         params = jax.tree.map(lambda x: x[seed_index or 0], params)
-    policy = networks.TanhGaussianPolicy(meta["act_dim"], tuple(meta["hidden"]))
+    policy = networks.TanhGaussianPolicy(meta["act_dim"], tuple(meta["hidden"]),
+                                         log_std_max=meta.get("log_std_max", 0.0))
     mean_, std_ = jnp.asarray(payload["obs_mean"]), jnp.asarray(payload["obs_std"])
 
     @jax.jit
