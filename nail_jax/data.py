@@ -194,6 +194,17 @@ def load(path: str, validate_data: bool = True) -> Dataset:
 
 
 def _from_nail_npz(z: dict) -> Dataset:
+    if "next_obs" not in z and "next_obs_final" in z and "episode_id" in z:
+        ep = z["episode_id"]
+        last = np.ones(ep.shape[0], bool)
+        last[:-1] = ep[1:] != ep[:-1]
+        if int(last.sum()) != z["next_obs_final"].shape[0]:
+            raise DatasetError(describe("next_obs_final", f"{int(last.sum())} rows (one per episode end)",
+                                        z["next_obs_final"].shape[0], "re-save the dataset with nail_jax.data.save"))
+        next_obs = np.empty_like(z["obs"])
+        next_obs[:-1] = z["obs"][1:]
+        next_obs[last] = z["next_obs_final"]
+        z = dict(z, next_obs=next_obs)
     missing = [k for k in ("obs", "action", "next_obs", "terminated", "truncated", "episode_id") if k not in z]
     if missing:
         raise DatasetError(describe("file keys", "obs, action, next_obs, terminated, truncated, episode_id",
@@ -227,9 +238,28 @@ def _from_valuedice_npz(z: dict, max_episode_steps: int = 1000) -> Dataset:
     return Dataset(t, {"source": "valuedice_npz"})
 
 
+def _next_obs_is_shifted_obs(t: Transitions) -> np.ndarray | None:
+    """Where every next_obs inside an episode is the following row's obs, return the mask of episode-final
+    rows (whose next_obs must be stored); else None."""
+    ep = np.asarray(t.episode_id)
+    last = np.ones(ep.shape[0], bool)
+    last[:-1] = ep[1:] != ep[:-1]
+    inner = ~last[:-1]
+    if np.array_equal(np.asarray(t.next_obs)[:-1][inner], np.asarray(t.obs)[1:][inner]):
+        return last
+    return None
+
+
 def save(ds: Dataset, path: str) -> None:
-    """Write the nail_jax `.npz` format atomically (write to a temporary file, then rename)."""
+    """Write the nail_jax `.npz` format atomically (write to a temporary file, then rename).
+
+    When next_obs repeats the next row's obs inside every episode (contiguous trajectories), only the
+    episode-final next_obs are stored (`next_obs_final`); `load` restores the full array exactly.
+    """
     arrays = {k: np.asarray(v) for k, v in ds.transitions._asdict().items() if v is not None}
+    last = _next_obs_is_shifted_obs(ds.transitions)
+    if last is not None:
+        arrays["next_obs_final"] = arrays.pop("next_obs")[last]
     arrays["metadata"] = np.asarray(json.dumps(ds.metadata, sort_keys=True))
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)

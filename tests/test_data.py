@@ -22,6 +22,21 @@ def test_nail_npz_round_trip(tmp_path):
     assert not [f for f in os.listdir(tmp_path) if f.startswith(".tmp") or f.endswith(".tmp")]
 
 
+def test_compact_next_obs_storage_is_lossless(tmp_path):
+    ds = synthetic_dataset(num_traj=5, T=30, obs_dim=7)
+    data.save(ds, str(tmp_path / "c.npz"))
+    with np.load(tmp_path / "c.npz") as z:
+        assert "next_obs" not in z.files and z["next_obs_final"].shape == (5, 7)
+    np.testing.assert_array_equal(data.load(str(tmp_path / "c.npz")).transitions.next_obs, ds.transitions.next_obs)
+    # shuffled rows are not contiguous trajectories: next_obs is then stored whole
+    perm = np.random.default_rng(0).permutation(len(ds))
+    shuffled = ds.take(perm)
+    data.save(shuffled, str(tmp_path / "s.npz"))
+    with np.load(tmp_path / "s.npz") as z:
+        assert "next_obs" in z.files
+    np.testing.assert_array_equal(data.load(str(tmp_path / "s.npz")).transitions.next_obs, shuffled.transitions.next_obs)
+
+
 def test_onail_npz_loader(tmp_path):
     rng = np.random.default_rng(0)
     s = rng.normal(size=(3, 10, 5)).astype(np.float32)
