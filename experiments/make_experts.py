@@ -11,6 +11,7 @@ after every evaluation, so --resume continues it), its policy is saved, and demo
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
 import sys
 
@@ -51,7 +52,8 @@ def main(argv=None) -> int:
 
         policy = load_policy(args.from_params)
         act = (lambda obs, k: policy(obs)) if args.deterministic else (lambda obs, k: policy(obs, k))
-        meta["source"] = f"expert policy {args.from_params}"
+        meta["source"] = f"expert policy {os.path.basename(args.from_params)}"
+        meta["expert_training"] = _training_record(args.from_params, args.env)
         meta.update(_versions())
     elif args.env == "pointmass":
         act = experts.pointmass_expert(0.0 if args.deterministic else args.noise_std)
@@ -69,6 +71,23 @@ def main(argv=None) -> int:
     return 0
 
 
+def _training_record(params_path: str, env_name: str) -> dict:
+    """What the expert file says about its training, plus the last line of its SAC log if one lies beside it."""
+    import json
+
+    from flax import serialization
+
+    with open(params_path, "rb") as f:
+        rec = json.loads(serialization.msgpack_restore(f.read())["meta"])
+    log = os.path.join(os.path.dirname(params_path), f"{env_name}_sac_log.jsonl")
+    if os.path.exists(log):
+        with open(log) as f:
+            last = json.loads(f.read().strip().splitlines()[-1])
+        rec.update(train_env_steps=last["env_steps"], train_wall_s=last["wall_s"], train_device="CPU"
+                   if jax.devices()[0].platform == "cpu" else jax.devices()[0].device_kind)
+    return rec
+
+
 def _versions() -> dict:
     import importlib.metadata as md
 
@@ -84,10 +103,7 @@ def _versions() -> dict:
 def train_sac_expert(args, env, episode_length) -> str:
     """Train with SAC in chunks (checkpointed), log each evaluation, save the policy; return its path."""
     import json
-    import os
     import time
-
-    import numpy as np
 
     from nail_jax import checkpoint, io as nio
     from nail_jax.experts_sac import make_expert_program
@@ -118,6 +134,7 @@ def train_sac_expert(args, env, episode_length) -> str:
         path = os.path.join(args.output_dir, f"{args.env}_expert.msgpack")
         nio.save_policy(path, state.policy_params, data.Normalizer.identity(env.observation_size), env.action_size,
                         cfg.hidden, {"env": args.env, "env_steps": int(state.env_steps), "trainer": "sac",
+                                     "train_command": " ".join(["python -m experiments.make_experts"] + sys.argv[1:]),
                                      "return_deterministic": float(r_d), "log_std_max": cfg.log_std_max})
     return os.path.join(args.output_dir, f"{args.env}_expert.msgpack")
 

@@ -1,0 +1,28 @@
+"""The expert pipeline in miniature on the point mass: SAC training, the saved expert, demonstrations with
+their metadata, and regeneration from the saved parameters."""
+import json
+
+import numpy as np
+
+from experiments.make_experts import main
+from nail_jax import data
+
+
+def test_sac_expert_pipeline_and_regeneration(tmp_path):
+    out = tmp_path / "experts"
+    common = ["--env=pointmass", "--num-trajectories=3", "--episode-length=50", f"--output-dir={out}"]
+    assert main(common + ["--trainer=sac", "--env-steps=10200", "--num-envs=2", "--eval-every=100"]) == 0
+    log = [json.loads(line) for line in (out / "pointmass_sac_log.jsonl").read_text().splitlines()]
+    assert len(log) == 2 and log[-1]["env_steps"] == 10200
+    ds = data.load(str(out / "pointmass.npz"))
+    m = ds.metadata
+    assert m["expert_training"]["trainer"] == "sac" and m["expert_training"]["train_env_steps"] == 10200
+    assert m["num_trajectories"] == 3 and len(ds) == 150 and "random_return" in m
+    np.testing.assert_allclose(np.bincount(ds.transitions.episode_id, weights=ds.transitions.reward),
+                               m["trajectory_returns"], rtol=1e-5)
+    # regenerate from the shipped parameters, same seed: the same demonstrations
+    regen = tmp_path / "regen.npz"
+    assert main(common + [f"--from-params={out / 'pointmass_expert.msgpack'}", f"--output={regen}"]) == 0
+    again = data.load(str(regen))
+    for a, b in zip(ds.transitions, again.transitions):
+        np.testing.assert_array_equal(a, b)
