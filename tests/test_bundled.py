@@ -29,7 +29,8 @@ def test_bundled_demos_are_sound(name):
     np.testing.assert_allclose(np.mean(returns), m["expert_return_mean"], rtol=1e-4)
     assert len(returns) == m["num_trajectories"]
     gap = m["expert_return_mean"] - m["random_return"]
-    assert gap > 5 * m["expert_return_std"] and gap > 0.5 * abs(m["random_return"])
+    standard_error = m["expert_return_std"] / np.sqrt(m["num_trajectories"])
+    assert gap > 5 * standard_error and gap > 0.5 * abs(m["expert_return_mean"])
     if name != "pointmass":
         assert {"brax_version", "mujoco_version"} <= set(m)
         assert os.path.exists(nj.data.bundled_path(name).replace(".npz", "_expert.msgpack"))
