@@ -1,0 +1,45 @@
+"""The counts behind README's note on Lemma 1 (exact tabular MDPs, float64).
+
+    python docs/lemma_check.py
+Part 1: on 300 random 5x3 MDPs (gamma 0.9), 10 random policies each: how many improve J_NAIL,pi~ over
+pi~ and how many of those still have a larger reverse KL. Part 2: on 40 random MDPs, whether NAIL's
+iterations (soft improvement; full greedy steps) decrease the reverse KL monotonically.
+"""
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+from nail_jax import tabular  # noqa: E402
+
+improving = violations = 0
+for seed in range(300):
+    ks = jax.random.split(jax.random.key(seed), 4)
+    mdp = tabular.random_mdp(ks[0], 5, 3, 0.9)
+    q = tabular.stationary_distribution(mdp, tabular.random_policy(ks[1], 5, 3, 0.7))
+    pt = tabular.random_policy(ks[2], 5, 3)
+    r_lb = jnp.log(q / tabular.stationary_distribution(mdp, pt)) + jnp.log(pt)
+    j_tilde = tabular.lower_bound_objective(mdp, pt, r_lb)
+    for j in range(10):
+        pi = tabular.random_policy(jax.random.fold_in(ks[3], j), 5, 3)
+        if tabular.lower_bound_objective(mdp, pi, r_lb) > j_tilde:
+            improving += 1
+            violations += int(tabular.reverse_kl(tabular.stationary_distribution(mdp, pi), q) >= -j_tilde)
+print(f"Lemma 1: {violations} of {improving} improving random policies had a larger reverse KL")
+
+for greedy in (False, True):
+    bad, worst = 0, 0.0
+    for seed in range(40):
+        ks = jax.random.split(jax.random.key(seed), 3)
+        mdp = tabular.random_mdp(ks[0], 5, 3, 0.9)
+        q = tabular.stationary_distribution(mdp, tabular.random_policy(ks[1], 5, 3, 0.7))
+        step = jax.jit(lambda pi: tabular.nail_iteration(mdp, pi, q, greedy=greedy))
+        pi = jnp.full((5, 3), 1 / 3)
+        kls = [tabular.reverse_kl(tabular.stationary_distribution(mdp, pi), q)]
+        for _ in range(60 if greedy else 300):
+            pi = step(pi)
+            kls.append(tabular.reverse_kl(tabular.stationary_distribution(mdp, pi), q))
+        bad += int(np.diff(np.array(kls)).max() > 1e-13)
+        worst = max(worst, float(kls[-1]))
+    print(f"NAIL iterations ({'greedy' if greedy else 'soft improvement'}): {40 - bad} of 40 MDPs monotone, "
+          f"largest final KL {worst:.1e}")
