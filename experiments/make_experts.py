@@ -116,11 +116,14 @@ def train_sac_expert(args, env, episode_length) -> str:
     ckpt = os.path.join(args.output_dir, f"{args.env}_sac_checkpoint.msgpack")
     log_path = os.path.join(args.output_dir, f"{args.env}_sac_log.jsonl")
     t0 = time.perf_counter()
-    state = init(jax.random.key(args.seed))
+    key = jax.random.key(args.seed)
     done = 0
     if args.resume and os.path.exists(ckpt):
-        state, extra = checkpoint.load(ckpt, jax.eval_shape(lambda: state))
+        # The checkpoint only needs the state's structure; running the random warm-up again would be wasted.
+        state, extra = checkpoint.load(ckpt, jax.eval_shape(prog.init, key))
         done = int(extra["chunks_done"])
+    else:
+        state = init(key)
     print(f"SAC expert on {args.env}: {prog.num_chunks} chunks of {prog.env_steps_per_chunk} env steps", flush=True)
     for i in range(done, prog.num_chunks):
         state, (r_s, r_d, m) = chunk(state)
