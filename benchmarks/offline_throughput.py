@@ -25,6 +25,7 @@ import numpy as np
 
 import nail_jax as nj
 from nail_jax.offline.train import DeviceData, run_iteration, sample_batch
+from nail_jax.precision import MATMUL_PRECISIONS, with_matmul_precision
 
 
 def synthetic_data(n: int, obs_dim: int, act_dim: int, seed: int = 0) -> DeviceData:
@@ -46,17 +47,18 @@ def peak_memory_bytes():
     return None if not stats else stats.get("peak_bytes_in_use")
 
 
-def make_fused(alg, d: DeviceData, seeds: int, iterations: int):
-    """Compile the fused path (`iterations` iterations in one call, vmapped over `seeds`).
+def make_fused(alg, d: DeviceData, seeds: int, iterations: int, precision: str = "default", unroll: int = 1):
+    """Compile the fused path (`iterations` iterations in one call, vmapped over `seeds`, the state donated),
+    with the library's matmul precision and scan unroll options.
     Returns (compile_s, run) where run() executes one call to completion and returns its seconds."""
     batch = alg.config.batch_size
 
     def run_iterations(state, key):
         def body(s, k):
-            return run_iteration(alg, s, k, d, batch)[0], None
+            return run_iteration(alg, s, k, d, batch, unroll)[0], None
         return jax.lax.scan(body, state, jax.random.split(key, iterations))[0]
 
-    fn = jax.jit(jax.vmap(run_iterations), donate_argnums=0)
+    fn = jax.jit(with_matmul_precision(jax.vmap(run_iterations), precision), donate_argnums=0)
     holder = {"states": jax.jit(jax.vmap(alg.init))(jax.random.split(jax.random.key(0), seeds)), "i": 0}
     t0 = time.perf_counter()
     compiled = fn.lower(holder["states"], jax.random.split(jax.random.key(0), seeds)).compile()
@@ -112,6 +114,10 @@ def main(argv=None):
     p.add_argument("--loop-max-seeds", type=int, default=64, help="largest seed count timed in the loop")
     p.add_argument("--sequential-max-seeds", type=int, default=8, help="largest seed count run one after another")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--variant-precisions", nargs="*", default=["float32", "bfloat16"], choices=MATMUL_PRECISIONS,
+                   help="extra fused ONAIL rows at the largest seed count, one per matmul precision")
+    p.add_argument("--variant-unrolls", type=int, nargs="*", default=[2, 4],
+                   help="extra fused ONAIL rows at the largest seed count, one per scan unroll")
     p.add_argument("--out", default="benchmarks/results/offline_throughput.json")
     p.add_argument("--tiny", action="store_true", help="a seconds-long smoke run")
     args = p.parse_args(argv)
@@ -119,6 +125,7 @@ def main(argv=None):
         args.seeds, args.hidden, args.batch_size, args.dataset_size = [1, 2], [16, 16], 16, 500
         args.critic_steps, args.actor_steps, args.fused_steps, args.loop_steps = 2, 4, 12, 3
         args.loop_max_seeds, args.sequential_max_seeds, args.repeats = 2, 2, 1
+        args.variant_precisions, args.variant_unrolls = args.variant_precisions[:1], args.variant_unrolls[:1]
 
     d = synthetic_data(args.dataset_size, args.obs_dim, args.act_dim)
     device = jax.devices()[0]
@@ -131,8 +138,17 @@ def main(argv=None):
         atomic_write_json(args.out, results)
 
     print(f"device: {results['device']}, jax {jax.__version__}")
-    header = f"{'algorithm':<10} {'seeds':>6} {'mode':<11} {'seed-updates/s':>15} {'compile s':>10} {'peak MiB':>9}"
+    header = f"{'algorithm':<10} {'seeds':>6} {'mode':<24} {'seed-updates/s':>15} {'compile s':>10} {'peak MiB':>9}"
     print(header)
+
+    def report(r):
+        results["rows"].append(r)
+        peak = "" if r["peak_bytes"] is None else f"{r['peak_bytes'] / 2**20:.0f}"
+        comp = "" if r["compile_s"] is None else f"{r['compile_s']:.1f}"
+        print(f"{r['algorithm']:<10} {r['seeds']:>6} {r['mode']:<24} {r['rate']:>15,.0f} {comp:>10} {peak:>9}",
+              flush=True)
+        save()
+
     for name in args.algorithms:
         alg = algorithm(name, args.obs_dim, args.act_dim, args.hidden, args.batch_size, args.critic_steps,
                         args.actor_steps)
@@ -154,12 +170,20 @@ def main(argv=None):
                 total = sum(single_run() for _ in range(seeds))  # the single-seed program once per seed
                 rows.append(dict(mode="sequential", rate=steps * seeds / total, compile_s=None))
             for r in rows:
-                r.update(algorithm=name, seeds=seeds, peak_bytes=peak_memory_bytes())
-                results["rows"].append(r)
-                peak = "" if r["peak_bytes"] is None else f"{r['peak_bytes'] / 2**20:.0f}"
-                comp = "" if r["compile_s"] is None else f"{r['compile_s']:.1f}"
-                print(f"{name:<10} {seeds:>6} {r['mode']:<11} {r['rate']:>15,.0f} {comp:>10} {peak:>9}", flush=True)
-            save()
+                r.update(algorithm=name, seeds=seeds, peak_bytes=peak_memory_bytes(), precision="default", unroll=1)
+                report(r)
+        if name != "onail":
+            continue
+        # The "make it fast" knobs, each measured alone against the default row above.
+        seeds = max(args.seeds)
+        variants = [(p_, 1) for p_ in args.variant_precisions] + [("default", u) for u in args.variant_unrolls]
+        for precision, unroll in variants:
+            compile_s, run = make_fused(alg, d, seeds, iterations, precision, unroll)
+            steps = iterations * alg.steps_per_iteration
+            rate = steps * seeds / float(np.median([run() for _ in range(args.repeats)]))
+            report(dict(mode=f"fused precision={precision}" if unroll == 1 else f"fused unroll={unroll}",
+                        rate=rate, compile_s=compile_s, algorithm=name, seeds=seeds,
+                        peak_bytes=peak_memory_bytes(), precision=precision, unroll=unroll))
     print(f"wrote {args.out}")
     return results
 

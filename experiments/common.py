@@ -1,6 +1,7 @@
-"""The shared driver of the offline CLIs (experiments.onail, experiments.valuedice, experiments.bc).
+"""The shared driver of the CLIs: offline (experiments.onail, .valuedice, .bc) and, through
+`experiments.online_common`, online (experiments.nail, .airl, .gail).
 
-It loads the demonstrations, builds `nail_jax.make_program`, compiles the vmapped init and chunk
+It loads the demonstrations, builds the program (`nail_jax.make_program` or its online twin), compiles the vmapped init and chunk
 functions ahead of time (so compile time is reported apart), runs chunk by chunk with a progress bar,
 and writes config.json, metrics.csv, curve.png, summary.json and policy.msgpack atomically.
 """
@@ -15,6 +16,7 @@ import os
 import shlex
 import sys
 import time
+from typing import Any, Callable, NamedTuple
 
 import jax
 import numpy as np
@@ -31,43 +33,22 @@ PAPER = {
 }
 
 
-def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=f"python -m experiments.{algorithm}", description=doc,
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    d = PAPER[algorithm]
+def add_shared_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags every CLI (offline and online) takes: data, evaluation, seeds, outputs, devices."""
     p.add_argument("--env", default=None,
                    help=f"environment name ({', '.join(nj.envs.ENV_NAMES)}) whose bundled demonstrations to use, "
                         "or a path to a dataset .npz (nail_jax, O-NAIL or ValueDice format)")
     p.add_argument("--num-seeds", type=int, default=10, help="seeds trained in one vmapped call")
     p.add_argument("--num-demos", type=int, default=None, help="expert trajectories to use (default: all)")
-    p.add_argument("--iterations", type=int, default=d["iterations"],
-                   help="outer iterations" + (" (validation blocks of --actor-steps BC steps)" if algorithm == "bc"
-                                             else " (each: --critic-steps then --actor-steps)"))
-    if algorithm != "bc":
-        p.add_argument("--critic-steps", type=int, default=None, help="N_Q critic steps per iteration (paper default)")
-    p.add_argument("--actor-steps", type=int, default=None,
-                   help="N_pi actor steps per iteration (paper default)" if algorithm != "bc"
-                   else "BC steps between validation checks (500)")
-    p.add_argument("--eval-every", type=int, default=d["eval_every"], help="iterations between evaluations")
     p.add_argument("--eval-episodes", type=int, default=10, help="rollouts per evaluation (stochastic and deterministic)")
     p.add_argument("--episode-length", type=int, default=None, help="steps per evaluation rollout (default: the env's, 1000 for Brax)")
-    p.add_argument("--backend", default="mjx", help="Brax physics backend for evaluation")
+    p.add_argument("--backend", default="mjx", help="Brax physics backend")
     p.add_argument("--eval-env", default=None, help="environment to evaluate in, when a dataset file records none")
-    p.add_argument("--batch-size", type=int, default=256, help="minibatch size")
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256], help="hidden layer widths of all networks")
-    if algorithm != "bc":
-        p.add_argument("--actor-lr", type=float, default=None, help="policy learning rate (paper default)")
-        p.add_argument("--critic-lr", type=float, default=None, help="critic learning rate (paper default)")
-        p.add_argument("--gradient-penalty", type=float, default=0.0, help="critic gradient-penalty weight")
-        p.add_argument("--bc-max-steps", type=int, default=100_000, help="max BC warm-start steps (early stopping)")
-    else:
-        p.add_argument("--lr", type=float, default=1e-4, help="BC learning rate")
-        p.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay")
-    p.add_argument("--bc-patience", type=int, default=20, help="validation checks without improvement before BC stops")
     p.add_argument("--gamma", type=float, default=0.99, help="discount")
-    p.add_argument("--init-states", choices=["all", "first"], default="all",
-                   help="s0 of the critic: all expert states (O-NAIL) or the first state of each trajectory")
     p.add_argument("--seed", type=int, default=0, help="base seed: selects demos and derives the per-seed keys")
+    p.add_argument("--matmul-precision", choices=list(nj.precision.MATMUL_PRECISIONS), default="default",
+                   help="matmul input precision; parameters stay float32 (default: the backend's, TF32 on H100)")
     p.add_argument("--output-dir", default=None, help="run folder (default runs/<algorithm>-<env>)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run in --output-dir")
     p.add_argument("--devices", type=int, default=None,
@@ -80,6 +61,35 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--process-id", type=int, default=None, help="this process's index, with --distributed")
     p.add_argument("--resume", metavar="DIR", default=None,
                    help="continue the run in DIR from its last checkpoint, with the flags it was started with")
+
+
+def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=f"python -m experiments.{algorithm}", description=doc,
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_shared_arguments(p)
+    d = PAPER[algorithm]
+    p.add_argument("--iterations", type=int, default=d["iterations"],
+                   help="outer iterations" + (" (validation blocks of --actor-steps BC steps)" if algorithm == "bc"
+                                             else " (each: --critic-steps then --actor-steps)"))
+    if algorithm != "bc":
+        p.add_argument("--critic-steps", type=int, default=None, help="N_Q critic steps per iteration (paper default)")
+    p.add_argument("--actor-steps", type=int, default=None,
+                   help="N_pi actor steps per iteration (paper default)" if algorithm != "bc"
+                   else "BC steps between validation checks (500)")
+    p.add_argument("--eval-every", type=int, default=d["eval_every"], help="iterations between evaluations")
+    p.add_argument("--batch-size", type=int, default=256, help="minibatch size")
+    if algorithm != "bc":
+        p.add_argument("--actor-lr", type=float, default=None, help="policy learning rate (paper default)")
+        p.add_argument("--critic-lr", type=float, default=None, help="critic learning rate (paper default)")
+        p.add_argument("--gradient-penalty", type=float, default=0.0, help="critic gradient-penalty weight")
+        p.add_argument("--bc-max-steps", type=int, default=100_000, help="max BC warm-start steps (early stopping)")
+    else:
+        p.add_argument("--lr", type=float, default=1e-4, help="BC learning rate")
+        p.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay")
+    p.add_argument("--bc-patience", type=int, default=20, help="validation checks without improvement before BC stops")
+    p.add_argument("--init-states", choices=["all", "first"], default="all",
+                   help="s0 of the critic: all expert states (O-NAIL) or the first state of each trajectory")
+    p.add_argument("--scan-unroll", type=int, default=1, help="gradient steps per lax.scan loop trip")
     return p
 
 
@@ -118,7 +128,8 @@ def make_config(algorithm: str, args, ds: nj.Dataset) -> nj.TrainConfig:
         ds.metadata.get("env", ""))
     return nj.TrainConfig(algorithm=algorithm, algo=algo, bc=bc_cfg, iterations=args.iterations,
                           eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-                          episode_length=int(episode_length), init_states=args.init_states, split_seed=args.seed)
+                          episode_length=int(episode_length), init_states=args.init_states, split_seed=args.seed,
+                          matmul_precision=args.matmul_precision, scan_unroll=args.scan_unroll)
 
 
 def prepare_output_dir(path: str, overwrite: bool) -> None:
@@ -134,9 +145,26 @@ def device_name() -> str:
     return "CPU" if d.platform == "cpu" else f"{d.platform.upper()} {getattr(d, 'device_kind', '')}".strip()
 
 
-def run(algorithm: str, doc: str, argv=None) -> int:
+class Experiment(NamedTuple):
+    """What a CLI's setup hands the shared driver. `program` has init(key, data), chunk(carry, data),
+    num_chunks, data, normalizer, algorithm.policy and policy_params(carry), as both nail_jax.make_program
+    (offline) and nail_jax.online.make_program do."""
+
+    program: Any
+    dataset: nj.Dataset
+    env_name: str
+    train_config: dict  # recorded in config.json
+    metrics_cls: type  # the program's metrics NamedTuple
+    x_field: str  # the metric on the learning curve's x axis
+    summary: Callable[..., dict]  # (metrics [seeds, evals], wall_s, carry) -> extra summary.json entries
+    finish: Callable[..., dict] | None = None  # (carry, out) -> more summary entries, after training (transfer)
+
+
+def run(algorithm: str, doc: str, argv=None, parser=None, setup=None) -> int:
+    """Parse, set up (default: the offline `setup_offline`), then `drive`. Returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser(algorithm, doc)
+    parser = parser or build_parser(algorithm, doc)
+    setup = setup or setup_offline
     args = parser.parse_args(argv)
     try:
         if args.resume:
@@ -145,7 +173,7 @@ def run(algorithm: str, doc: str, argv=None) -> int:
             args.resume = True
         elif args.env is None:
             parser.error("--env is required (or --resume DIR)")
-        return _run(algorithm, args, argv)
+        return drive(algorithm, args, argv, setup)
     except NailError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -187,7 +215,40 @@ class _StopFlag:
             signal.signal(s, h)
 
 
-def _run(algorithm: str, args, argv) -> int:
+def load_dataset(args):
+    """(full dataset, selected demos, env name, env), validated against the environment."""
+    ds_all, env_name = resolve_dataset(args)
+    env = nj.envs.make_env(env_name, args.backend)
+    nj.data.validate(ds_all, env.observation_size, env.action_size, name=os.path.basename(args.env))
+    if args.num_seeds < 1:
+        raise nj.ConfigError(f"num_seeds: expected a positive integer, found {args.num_seeds}. Fix: pass --num-seeds >= 1")
+    ds = ds_all if args.num_demos is None else nj.data.select_trajectories(ds_all, args.num_demos, args.seed)
+    return ds, env_name, env
+
+
+def setup_offline(algorithm: str, args) -> Experiment:
+    ds, env_name, env = load_dataset(args)
+    config = make_config(algorithm, args, ds)
+    program = nj.make_program(config, ds, env)
+
+    def summary(metrics, wall_s, carry):
+        bc_returns = metrics.stochastic_return[:, 0] if algorithm != "bc" else None
+        out = {"bc_return_mean": None if bc_returns is None else mean_ci95(bc_returns)[0],
+               "gradient_steps": int(metrics.gradient_steps[:, -1].max()),
+               "seed_updates_per_s": float(metrics.gradient_steps[:, -1].sum() / wall_s),
+               "diverged_seeds": {str(i): int(d) for i, d in enumerate(metrics.diverged_at[:, -1]) if d >= 0}}
+        if out["diverged_seeds"]:
+            print(f"warning: seeds diverged and were frozen at their last finite state (seed: gradient step): "
+                  f"{out['diverged_seeds']}", file=sys.stderr)
+        return out
+
+    return Experiment(program, ds, env_name, dataclasses.asdict(config), nj.offline.train.EvalMetrics,
+                      "gradient_steps", summary)
+
+
+def drive(algorithm: str, args, argv, setup) -> int:
+    """The shared run loop: compile ahead of time, run chunk by chunk with a progress bar, checkpoint after
+    every evaluation, stop cleanly on SIGINT/SIGTERM, resume, and write the outputs."""
     from tqdm import tqdm
 
     from nail_jax import checkpoint
@@ -196,19 +257,13 @@ def _run(algorithm: str, args, argv) -> int:
     if args.distributed:
         jax.distributed.initialize(args.coordinator_address, args.num_processes, args.process_id)
     is_main = jax.process_index() == 0
-    ds_all, env_name = resolve_dataset(args)
-    env = nj.envs.make_env(env_name, args.backend)
-    nj.data.validate(ds_all, env.observation_size, env.action_size, name=os.path.basename(args.env))
-    if args.num_seeds < 1:
-        raise nj.ConfigError(f"num_seeds: expected a positive integer, found {args.num_seeds}. Fix: pass --num-seeds >= 1")
-    ds = ds_all if args.num_demos is None else nj.data.select_trajectories(ds_all, args.num_demos, args.seed)
-    config = make_config(algorithm, args, ds)
+    exp = setup(algorithm, args)
+    program, ds, env_name = exp.program, exp.dataset, exp.env_name
     out = args.output_dir or os.path.join("runs", f"{algorithm}-{env_name}")
     ckpt_path = os.path.join(out, "checkpoint.msgpack")
     if not args.resume:
         prepare_output_dir(out, args.overwrite)
 
-    program = nj.make_program(config, ds, env)
     mesh = sh.seed_mesh(sh.choose_devices(args.num_seeds, args.devices))
     n_dev = mesh.devices.size
     keys = sh.shard_seeds(jax.random.split(jax.random.key(args.seed), args.num_seeds), mesh)
@@ -220,7 +275,7 @@ def _run(algorithm: str, args, argv) -> int:
             "algorithm": algorithm, "env": env_name, "dataset": args.env, "num_seeds": args.num_seeds,
             "num_demos": ds.num_trajectories, "seed": args.seed, "backend": args.backend, "device": device,
             "num_devices": n_dev,
-            "command": command, "argv": argv, "train_config": dataclasses.asdict(config)})
+            "command": command, "argv": argv, "train_config": exp.train_config})
     print(f"{algorithm} on {env_name}: {ds.num_trajectories} demos, {len(ds)} transitions, "
           f"{args.num_seeds} seeds, device {device}" + (f" (seeds sharded over {n_dev} devices)" if n_dev > 1 else ""))
 
@@ -240,7 +295,7 @@ def _run(algorithm: str, args, argv) -> int:
     if args.resume:
         carry, extra = checkpoint.load(ckpt_path, carry_shape)
         carry = sh.shard_seeds(carry, mesh)
-        history = [nj.offline.train.EvalMetrics(**{k: np.asarray(v) for k, v in h.items()}) for h in extra["history"]]
+        history = [exp.metrics_cls(**{k: np.asarray(v) for k, v in h.items()}) for h in extra["history"]]
         done, prior_wall = int(extra["chunks_done"]), float(extra["wall_time_s"])
         print(f"resuming from evaluation {done}/{program.num_chunks} in {out}")
     else:
@@ -278,40 +333,54 @@ def _run(algorithm: str, args, argv) -> int:
     metrics = jax.tree.map(lambda *xs: np.stack(xs, axis=1), *history)  # [seeds, evals]
     carry = sh.to_host(carry)
     if is_main:
-        write_outputs(out, algorithm, env_name, args, ds, program, carry, metrics, wall_s, compile_s, device)
+        write_outputs(out, algorithm, env_name, ds, exp, carry, metrics, wall_s, compile_s, device)
     return 0
 
 
-def write_outputs(out, algorithm, env_name, args, ds, program, carry, metrics, wall_s, compile_s, device):
-    expert = ds.metadata.get("expert_return_mean")
-    random_ = ds.metadata.get("random_return")
+CSV_NAMES = {"stochastic_return": "return_stochastic", "deterministic_return": "return_deterministic"}
+
+
+def metrics_csv(algorithm: str, env_name: str, metrics, expert, random_) -> str:
+    """One row per seed and evaluation: every metric field, with the normalised score after the returns."""
+    fields = list(metrics._fields)
+    cols = [CSV_NAMES.get(f, f) for f in fields]
+    at = cols.index("return_deterministic") + 1
+    cols.insert(at, "normalized_score")
     rows = io.StringIO()
     w = csv.writer(rows)
-    fields = ["algorithm", "env", "seed", "eval_index", "gradient_steps", "return_stochastic",
-              "return_deterministic", "normalized_score", "critic_loss", "actor_loss", "bc_val_nll", "diverged_at"]
-    w.writerow(fields)
+    w.writerow(["algorithm", "env", "seed", "eval_index"] + cols)
     S, E = metrics.stochastic_return.shape
     for s in range(S):
         for e in range(E):
-            r = metrics.stochastic_return[s, e]
-            w.writerow([algorithm, env_name, s, e, int(metrics.gradient_steps[s, e]), f"{r:.6g}",
-                        f"{metrics.deterministic_return[s, e]:.6g}",
-                        f"{float(normalized_score(r, expert, random_)):.6g}", f"{metrics.critic_loss[s, e]:.6g}",
-                        f"{metrics.actor_loss[s, e]:.6g}", f"{metrics.bc_val_nll[s, e]:.6g}",
-                        int(metrics.diverged_at[s, e])])
-    nio.atomic_write_text(os.path.join(out, "metrics.csv"), rows.getvalue())
+            vals = []
+            for f in fields:
+                v = np.asarray(getattr(metrics, f))[s, e]
+                vals.append(int(v) if np.issubdtype(v.dtype, np.integer) else f"{float(v):.6g}")
+            vals.insert(at, f"{float(normalized_score(metrics.stochastic_return[s, e], expert, random_)):.6g}")
+            w.writerow([algorithm, env_name, s, e] + vals)
+    return rows.getvalue()
+
+
+def write_outputs(out, algorithm, env_name, ds, exp: Experiment, carry, metrics, wall_s, compile_s, device):
+    expert = ds.metadata.get("expert_return_mean")
+    random_ = ds.metadata.get("random_return")
+    nio.atomic_write_text(os.path.join(out, "metrics.csv"), metrics_csv(algorithm, env_name, metrics, expert, random_))
 
     final = metrics.stochastic_return[:, -1]
     final_mean, final_ci = mean_ci95(final)
-    bc_returns = metrics.stochastic_return[:, 0] if algorithm != "bc" else None
-    steps = metrics.gradient_steps.mean(0)
+    S = final.shape[0]
+    band = metrics.stochastic_return[:, 0] if exp.x_field == "gradient_steps" and algorithm != "bc" else None
+    steps = np.asarray(getattr(metrics, exp.x_field)).mean(0)
     png = nj.plotting.learning_curve_png(steps, metrics.stochastic_return, algorithm,
-                                         f"{algorithm} on {env_name} ({ds.num_trajectories} demos)", bc_returns, expert)
+                                         f"{algorithm} on {env_name} ({ds.num_trajectories} demos)", band, expert,
+                                         xlabel=exp.x_field.replace("_", " "))
     nio.atomic_write_bytes(os.path.join(out, "curve.png"), png)
 
-    alg = program.algorithm
+    program = exp.program
+    policy = program.algorithm.policy
     nio.save_policy(os.path.join(out, "policy.msgpack"), program.policy_params(carry), program.normalizer,
-                    alg.policy.act_dim, alg.policy.hidden, {"num_seeds": int(S), "env": env_name})
+                    policy.act_dim, policy.hidden, {"num_seeds": int(S), "env": env_name,
+                                                    "log_std_max": float(policy.log_std_max)})
     norm = normalized_score(final, expert, random_)
     summary = {
         "algorithm": algorithm, "env": env_name, "num_seeds": int(S), "num_demos": ds.num_trajectories,
@@ -320,15 +389,11 @@ def write_outputs(out, algorithm, env_name, args, ds, program, carry, metrics, w
         "final_return_mean": final_mean, "final_return_ci95": final_ci,
         "expert_return": expert, "random_return": random_,
         "normalized_score": mean_ci95(norm)[0], "normalized_score_ci95": mean_ci95(norm)[1],
-        "bc_return_mean": None if bc_returns is None else mean_ci95(bc_returns)[0],
-        "gradient_steps": int(metrics.gradient_steps[:, -1].max()),
         "wall_time_s": wall_s, "compile_time_s": compile_s, "device": device,
-        "seed_updates_per_s": float(metrics.gradient_steps[:, -1].sum() / wall_s),
-        "diverged_seeds": {str(i): int(d) for i, d in enumerate(metrics.diverged_at[:, -1]) if d >= 0},
     }
-    if summary["diverged_seeds"]:
-        print(f"warning: seeds diverged and were frozen at their last finite state (seed: gradient step): "
-              f"{summary['diverged_seeds']}", file=sys.stderr)
+    summary.update(exp.summary(metrics, wall_s, carry))
+    if exp.finish is not None:
+        summary.update(exp.finish(carry, out))
     nio.atomic_write_json(os.path.join(out, "summary.json"), summary)
     print(f"final return {final_mean:.2f} +- {final_ci:.2f} (95% CI over {S} seeds); normalised score "
           f"{summary['normalized_score']:.3f}; run {wall_s:.1f} s + compile {compile_s:.1f} s on {device}")

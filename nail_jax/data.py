@@ -67,13 +67,23 @@ class Dataset:
 # -------------------------------------------------------------------------------------------------
 
 
-def validate(ds: Dataset, obs_dim: int | None = None, act_dim: int | None = None, name: str = "dataset") -> Dataset:
+def validate(ds: Dataset, obs_dim: int | None = None, act_dim: int | None = None, name: str = "dataset",
+             require_actions: bool = True) -> Dataset:
     """Check shapes, dtypes, finiteness and action bounds; raise `DatasetError` naming the problem.
 
     Actions must lie in [-1, 1] (the tanh policy's range); obs/act dims must match the environment when
-    `obs_dim` / `act_dim` are given.
+    `obs_dim` / `act_dim` are given. With `require_actions=False` (state-only imitation), a dataset may
+    hold `action=None`.
     """
     t = ds.transitions
+    if t.action is None:
+        if require_actions:
+            raise DatasetError(describe(f"{name}.action", "expert actions [N, A]", "none (action=None)",
+                                        "record the actions, or imitate from observations (online NAIL/GAIL "
+                                        "with observation='state' or 'state_transition')"))
+        z = np.zeros((np.shape(t.obs)[0], 0 if act_dim is None else act_dim), np.float32)
+        validate(Dataset(t._replace(action=z), ds.metadata), obs_dim, None, name)
+        return ds
     n = t.obs.shape[0] if np.ndim(t.obs) >= 1 else 0
     if n == 0:
         raise DatasetError(describe(f"{name}.obs", "at least one transition", "0 transitions",

@@ -9,8 +9,9 @@ from nail_jax.stats import mean_ci95
 
 
 def learning_curve_png(steps: np.ndarray, returns: np.ndarray, label: str, title: str,
-                       bc_returns: np.ndarray | None = None, expert_return: float | None = None) -> bytes:
-    """PNG bytes: mean return +- 95% CI over seeds against gradient steps, each seed as a thin line, and
+                       bc_returns: np.ndarray | None = None, expert_return: float | None = None,
+                       xlabel: str = "gradient steps") -> bytes:
+    """PNG bytes: mean return +- 95% CI over seeds against `xlabel` (gradient or environment steps), each seed as a thin line, and
     the BC warm start's returns as a 95% band. steps [E], returns [seeds, E], bc_returns [seeds]."""
     import matplotlib
 
@@ -29,7 +30,7 @@ def learning_curve_png(steps: np.ndarray, returns: np.ndarray, label: str, title
         ax.axhline(m, color="C1", lw=1)
     if expert_return is not None:
         ax.axhline(expert_return, color="k", ls="--", lw=1, label="expert")
-    ax.set_xlabel("gradient steps")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("return (stochastic policy)")
     ax.set_title(title)
     ax.legend(loc="best", fontsize=8)

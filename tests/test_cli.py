@@ -112,3 +112,34 @@ def test_offline_benchmark_tiny_mode_writes_its_table(tmp_path, capsys):
     assert ("onail", 2, "fused") in modes and ("onail", 2, "loop") in modes and ("bc", 2, "sequential") in modes
     assert all(r["rate"] > 0 for r in saved["rows"]) and saved["device"] == "CPU"
     assert "seed-updates/s" in capsys.readouterr().out
+
+
+def test_roofline_reads_the_benchmark_json(tmp_path, capsys):
+    from benchmarks.offline_throughput import main as bench
+    from benchmarks.roofline import analytic_flops, main as roofline, xla_flops
+
+    tp = tmp_path / "bench.json"
+    bench(["--tiny", "--algorithms", "onail", "--seeds", "2", "--out", str(tp)])
+    modes = {r["mode"] for r in json.loads(tp.read_text())["rows"]}
+    assert {"fused", "fused precision=float32", "fused unroll=2"} <= modes  # the "make it fast" variants
+    out = tmp_path / "roofline.json"
+    r = roofline(["--tiny", "--throughput", str(tp), "--out", str(out)])
+    assert all(row["tflops"] > 0 for row in r["matmul"]) and r["achieved"]
+    # At the paper's sizes the layer-size FLOPs agree with XLA's own count of the compiled steps (the model
+    # ignores elementwise work, a few percent there; it dominates only in the tiny networks above).
+    f, fx = analytic_flops(27, 8, [256, 256], 256), xla_flops(27, 8, [256, 256], 256)
+    for k in ("critic_step", "actor_step"):
+        assert abs(f[k] - fx[k]) / fx[k] < 0.05  # hand count: Q and pi forwards on 2x256 MLPs, ant dims
+    assert f["policy_forward_per_sample"] == 2 * (27 * 256 + 256 * 256 + 256 * 16)
+    assert f["critic_forward_per_sample"] == 2 * (35 * 256 + 256 * 256 + 256)
+
+
+def test_online_benchmark_tiny_mode_writes_its_table(tmp_path, capsys):
+    from benchmarks.online_throughput import main
+
+    out = tmp_path / "online.json"
+    main(["--tiny", "--algorithms", "nail", "--seeds", "2", "--out", str(out)])
+    rows = json.loads(out.read_text())["rows"]
+    assert {r["mode"] for r in rows} == {"full", "rollout"}
+    assert all(r["env_steps_per_s"] > 0 and r["updates_per_s"] > 0 and r["compile_s"] > 0 for r in rows)
+    assert "env steps/s" in capsys.readouterr().out

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from nail_jax import data as data_lib
 from nail_jax import envs as envs_lib
 from nail_jax.errors import ConfigError, describe
+from nail_jax.precision import check_matmul_precision, with_matmul_precision
 from nail_jax.offline import bc
 from nail_jax.offline.api import ALGORITHMS, make_algorithm
 from nail_jax.offline.common import Algorithm, Batch, OfflineState, make_config
@@ -38,6 +39,9 @@ class TrainConfig:
     init_states: str = "all"  # s0: "all" expert states (O-NAIL) or the "first" state of each trajectory
     bc_warm_start: bool = True
     split_seed: int = 0  # the train/validation split of trajectories
+    # Performance knobs (benchmarks/README measure them); neither changes the maths.
+    matmul_precision: str = "default"  # see nail_jax.precision: "default" | "float32" | "tensorfloat32" | "bfloat16"
+    scan_unroll: int = 1  # gradient steps per iteration of each phase's lax.scan loop
 
     def resolved_algo(self):
         if self.algorithm not in ALGORITHMS:
@@ -134,8 +138,10 @@ def sample_batch(d: DeviceData, key: Array, batch_size: int) -> Batch:
     return Batch(d.obs[i], d.action[i], d.next_obs[i], d.init_obs[j], d.terminated[i])
 
 
-def run_iteration(alg: Algorithm, state: OfflineState, key: Array, d: DeviceData, batch_size: int):
-    """One iteration: each phase as a `lax.scan` of its steps, then the end-of-iteration hook.
+def run_iteration(alg: Algorithm, state: OfflineState, key: Array, d: DeviceData, batch_size: int,
+                  unroll: int = 1):
+    """One iteration: each phase as a `lax.scan` of its steps (`unroll` steps per loop trip, which lets
+    XLA fuse across steps and saves loop overhead), then the end-of-iteration hook.
     Returns the state and the mean loss of each phase."""
     phase_losses = []
     for phase, k in zip(alg.phases, jax.random.split(key, len(alg.phases))):
@@ -144,7 +150,8 @@ def run_iteration(alg: Algorithm, state: OfflineState, key: Array, d: DeviceData
             s, m = phase.step(s, sample_batch(d, k_b, batch_size), k_s)
             return s, m["loss"]
 
-        state, ls = jax.lax.scan(body, state, jax.random.split(k, phase.num_steps))
+        state, ls = jax.lax.scan(body, state, jax.random.split(k, phase.num_steps),
+                                 unroll=max(1, min(unroll, phase.num_steps)))
         phase_losses.append(ls.mean())
     state = alg.end_of_iteration(state)
     return state.replace(step=state.step + alg.steps_per_iteration), phase_losses
@@ -153,7 +160,8 @@ def run_iteration(alg: Algorithm, state: OfflineState, key: Array, d: DeviceData
 def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> TrainProgram:
     """Build the init/chunk functions of an experiment; `make_train` fuses them into `train(key)`."""
     algo_config = config.resolved_algo()
-    for field in ("iterations", "eval_every", "eval_episodes", "episode_length"):
+    check_matmul_precision(config.matmul_precision)
+    for field in ("iterations", "eval_every", "eval_episodes", "episode_length", "scan_unroll"):
         v = getattr(config, field)
         if not (isinstance(v, int) and v >= 1):
             raise ConfigError(describe(field, "a positive integer", v, f"pass {field} >= 1"))
@@ -232,7 +240,7 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
 
             def body(c, k):
                 s, div = c
-                new, phase_losses = run_iteration(alg, s, k, dd, batch_size)
+                new, phase_losses = run_iteration(alg, s, k, dd, batch_size, config.scan_unroll)
                 losses = jnp.stack(phase_losses)
                 # A non-finite loss or parameter freezes this seed only; the other seeds go on.
                 ok = all_finite((new.policy_params, new.critic_params)) & jnp.all(jnp.isfinite(losses))
@@ -244,6 +252,8 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
             m = metrics(carry.bc_steps + state.step, state.policy_params, k_eval, ls[-1, 0], ls[-1, -1], diverged=div)
             return Carry(state, k_next, carry.bc_steps, div), m
 
+    init = with_matmul_precision(init, config.matmul_precision)
+    chunk = with_matmul_precision(chunk, config.matmul_precision)
     return TrainProgram(init, chunk, config.iterations // config.eval_every, d, norm, alg, config)
 
 

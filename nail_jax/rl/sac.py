@@ -65,9 +65,20 @@ class SAC(NamedTuple):
     update: Callable[[SACState, Any], tuple[SACState, dict]]
 
 
-def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Array] | None = None) -> SAC:
+def make_policy(config: SACConfig, act_dim: int) -> networks.TanhGaussianPolicy:
+    """The policy network `make_sac` trains (also what a reward needing log pi~ must evaluate)."""
+    return networks.TanhGaussianPolicy(act_dim, tuple(config.hidden), log_std_max=config.log_std_max)
+
+
+def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Array] | None = None,
+             log_prior_fn: Callable[[Array, Array, Any], Array] | None = None) -> SAC:
+    """SAC on `env`. `reward_fn(transition, aux)` replaces the environment reward; `log_prior_fn(obs, action,
+    aux) -> log pi~(action|obs)` turns the entropy bonus -alpha log pi into -alpha (log pi - log pi~), i.e.
+    maximises E[sum_t gamma^t (r - alpha KL(pi || pi~))]. Both read the auxiliary pytree `aux` passed to
+    `update`. The prior is only ever evaluated at actions of the current policy, never at old buffer actions.
+    """
     obs_dim, act_dim = env.observation_size, env.action_size
-    policy = networks.TanhGaussianPolicy(act_dim, tuple(config.hidden), log_std_max=config.log_std_max)
+    policy = make_policy(config, act_dim)
     critic = networks.QCritic(tuple(config.hidden))
     pi_opt, q_opt, a_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr), optax.adam(config.alpha_lr)
     target_entropy = -float(act_dim) if config.target_entropy is None else config.target_entropy
@@ -106,8 +117,10 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
         reward = config.reward_scale * reward
         alpha = jnp.exp(state.log_alpha)
 
-        # critic: r + gamma (1 - terminated) (min Q'(s', a') - alpha log pi(a'|s')), a' ~ pi
+        # critic: r + gamma (1 - terminated) (min Q'(s', a') - alpha [log pi - log pi~](a'|s')), a' ~ pi
         a_next, _, logp_next = distributions.sample(k_next, *policy.apply(state.policy_params, b.next_obs))
+        if log_prior_fn is not None:
+            logp_next = logp_next - log_prior_fn(b.next_obs, a_next, aux)
         q_next = jnp.min(q_apply(state.target_q_params, b.next_obs, a_next), axis=0)
         target = reward + config.gamma * (1.0 - b.terminated.astype(jnp.float32)) * (q_next - alpha * logp_next)
         target = jax.lax.stop_gradient(target)
@@ -123,7 +136,8 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
         def pi_loss(pp):
             a, _, logp = distributions.sample(k_pi, *policy.apply(pp, b.obs))
             q = jnp.min(q_apply(q_params, b.obs, a), axis=0)
-            return jnp.mean(alpha * logp - q), logp
+            log_ratio = logp if log_prior_fn is None else logp - log_prior_fn(b.obs, a, aux)
+            return jnp.mean(alpha * log_ratio - q), logp
 
         (pl, logp), pg = jax.value_and_grad(pi_loss, has_aux=True)(state.policy_params)
         upd, pi_opt_state = pi_opt.update(pg, state.policy_opt, state.policy_params)

@@ -1,0 +1,114 @@
+"""Online throughput: environment steps/s and gradient updates/s of NAIL, AIRL and GAIL iterations (rollout
+of N parallel environments, discriminator steps, soft actor-critic steps, all in one compiled call), swept
+over the number of parallel environments and of vmapped seeds, with compile time apart.
+
+    python benchmarks/online_throughput.py                   # Brax ant (MJX), prints a table, writes JSON
+    python benchmarks/online_throughput.py --tiny            # seconds on a CPU, on the point mass (tests)
+
+Each row also times the rollout alone (one discriminator and one policy step per iteration), which bounds
+the environment throughput. A measurement, never a test: it asserts nothing about speed.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import jax
+import numpy as np
+
+import nail_jax as nj
+from nail_jax import online
+from nail_jax.io import atomic_write_json
+from nail_jax.rl.sac import SACConfig
+
+
+def make_config(algorithm: str, num_envs: int, args, rollout_only: bool) -> online.OnlineConfig:
+    sac = SACConfig(num_envs=num_envs, batch_size=args.batch_size, buffer_size=args.buffer_size,
+                    hidden=tuple(args.hidden))
+    return online.OnlineConfig(
+        algorithm=algorithm, rollout_length=args.rollout_length, warmup_steps=1,
+        disc_steps=1 if rollout_only else args.disc_steps, policy_steps=1 if rollout_only else args.policy_steps,
+        disc_batch_size=args.batch_size, disc_hidden=tuple(args.hidden), sac=sac, episode_length=args.episode_length,
+        iterations=args.iterations, eval_every=args.iterations, eval_episodes=1)
+
+
+def time_iterations(config, env, demos, seeds: int, repeats: int):
+    """(compile_s, seconds per call) of `config.iterations` iterations vmapped over `seeds`, state donated."""
+    program = online.make_program(config, env, demos)
+    keys = jax.random.split(jax.random.key(0), seeds)
+    carry = jax.jit(jax.vmap(lambda k: program.init(k, program.data)[0]))(keys)
+
+    def run(c):
+        return jax.lax.scan(lambda c, _: (program.iteration(c, program.data)[0], None), c, None,
+                            length=config.iterations)[0]
+
+    fn = jax.jit(jax.vmap(run), donate_argnums=0)
+    t0 = time.perf_counter()
+    compiled = fn.lower(carry).compile()
+    compile_s = time.perf_counter() - t0
+    carry = jax.block_until_ready(compiled(carry))  # warm-up
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        carry = jax.block_until_ready(compiled(carry))
+        times.append(time.perf_counter() - t)
+    return compile_s, float(np.median(times))
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="ant")
+    p.add_argument("--backend", default="mjx")
+    p.add_argument("--algorithms", nargs="+", default=["nail", "airl", "gail"])
+    p.add_argument("--num-envs", type=int, nargs="+", default=[128, 512, 2048])
+    p.add_argument("--seeds", type=int, nargs="+", default=[1, 4])
+    p.add_argument("--rollout-length", type=int, default=8)
+    p.add_argument("--policy-steps", type=int, default=128)
+    p.add_argument("--disc-steps", type=int, default=8)
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--buffer-size", type=int, default=200_000)
+    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--episode-length", type=int, default=1000)
+    p.add_argument("--iterations", type=int, default=10, help="iterations per timed call")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out", default="benchmarks/results/online_throughput.json")
+    p.add_argument("--tiny", action="store_true", help="a seconds-long smoke run on the point mass")
+    args = p.parse_args(argv)
+    if args.tiny:
+        args.env, args.num_envs, args.seeds, args.hidden, args.batch_size = "pointmass", [4], [1, 2], [16], 32
+        args.buffer_size, args.policy_steps, args.disc_steps, args.iterations, args.repeats = 1000, 4, 2, 2, 1
+        args.episode_length, args.rollout_length = 20, 4
+
+    env = nj.envs.make_env(args.env, args.backend)
+    demos = nj.load_demos(args.env)
+    device = jax.devices()[0]
+    results = {"device": "CPU" if device.platform == "cpu" else device.device_kind, "jax": jax.__version__,
+               "env": args.env, "backend": args.backend, "args": vars(args), "rows": []}
+    print(f"device: {results['device']}, env {args.env} ({args.backend})")
+    print(f"{'algorithm':<6} {'envs':>5} {'seeds':>5} {'mode':<9} {'env steps/s':>12} {'updates/s':>10} "
+          f"{'compile s':>9}")
+    for name in args.algorithms:
+        for num_envs in args.num_envs:
+            for seeds in args.seeds:
+                for rollout_only in (False, True):
+                    cfg = make_config(name, num_envs, args, rollout_only)
+                    compile_s, sec = time_iterations(cfg, env, demos, seeds, args.repeats)
+                    env_steps = seeds * cfg.iterations * cfg.env_steps_per_iteration
+                    updates = seeds * cfg.iterations * (cfg.policy_steps + cfg.disc_steps)
+                    row = dict(algorithm=name, num_envs=num_envs, seeds=seeds,
+                               mode="rollout" if rollout_only else "full", env_steps_per_s=env_steps / sec,
+                               updates_per_s=updates / sec, compile_s=compile_s, seconds_per_call=sec,
+                               config=dict(policy_steps=cfg.policy_steps, disc_steps=cfg.disc_steps,
+                                           rollout_length=cfg.rollout_length))
+                    results["rows"].append(row)
+                    print(f"{name:<6} {num_envs:>5} {seeds:>5} {row['mode']:<9} {row['env_steps_per_s']:>12,.0f} "
+                          f"{row['updates_per_s']:>10,.0f} {compile_s:>9.1f}", flush=True)
+                    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+                    atomic_write_json(args.out, results)
+    print(f"wrote {args.out}")
+    return results
+
+
+if __name__ == "__main__":
+    main()

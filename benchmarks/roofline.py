@@ -1,0 +1,163 @@
+"""Roofline of the fused ONAIL update: floating-point work per step, the device's measured matmul rate,
+and the fraction of it that `offline_throughput.py` achieved.
+
+    python benchmarks/roofline.py --throughput benchmarks/results/offline_throughput.json \
+        --out benchmarks/results/roofline.json
+
+The work of one step is computed two ways: from the layer sizes (a dense layer costs 2*in*out FLOPs per
+sample forward, and as much again for each of its weight and input gradients), and from XLA's own cost
+analysis of the compiled single-seed step. The matmul rate is timed on square float32 matmuls at each
+matmul precision, and on the batched [seeds, batch, hidden] x [seeds, hidden, hidden] shape that the
+vmapped networks actually issue. A measurement, never a test.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import nail_jax as nj
+from nail_jax.io import atomic_write_json
+from nail_jax.offline.train import sample_batch
+from nail_jax.precision import with_matmul_precision
+
+
+
+def dense_flops(sizes) -> int:
+    """Forward FLOPs per sample of an MLP with layer widths `sizes` = [in, h1, ..., out]."""
+    return sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+
+def analytic_flops(obs_dim: int, act_dim: int, hidden, batch: int) -> dict:
+    """FLOPs of one ONAIL critic step and one actor step (B = B0 = batch), from layer sizes.
+
+    critic step: pi~ forward at s' and s0 (no gradient); Q forward at (s,a), (s',a'), (s0,a0) and its
+                 backward, weight gradients plus hidden-layer input gradients (~2x forward);
+    actor step:  pi forward + backward (~3x), pi~ forward, Q forward and its backward to the action input
+                 only (Q's weights are frozen: ~2x forward in total).
+    """
+    h = list(hidden)
+    f_pi = dense_flops([obs_dim] + h + [2 * act_dim])
+    f_q = dense_flops([obs_dim + act_dim] + h + [1])
+    critic = batch * (2 * f_pi + 3 * 3 * f_q)
+    actor = batch * (3 * f_pi + f_pi + 2 * f_q)
+    return {"policy_forward_per_sample": f_pi, "critic_forward_per_sample": f_q, "critic_step": critic,
+            "actor_step": actor}
+
+
+def xla_flops(obs_dim: int, act_dim: int, hidden, batch: int) -> dict:
+    """XLA's cost-analysis FLOPs of the compiled single-seed critic and actor steps."""
+    alg = nj.make_algorithm("onail", obs_dim, act_dim, hidden=tuple(hidden), batch_size=batch)
+    state = alg.init(jax.random.key(0))
+    rng = np.random.default_rng(0)
+    f = lambda *s: jnp.asarray(rng.normal(size=s).astype(np.float32))
+    from nail_jax.offline.train import DeviceData
+    d = DeviceData(f(4096, obs_dim), jnp.tanh(f(4096, act_dim)), f(4096, obs_dim), jnp.zeros(4096, bool),
+                   f(4096, obs_dim), f(8, obs_dim), f(8, act_dim))
+    out = {}
+    for phase in alg.phases:
+        step = lambda s, k, phase=phase: phase.step(s, sample_batch(d, k, batch), k)
+        cost = jax.jit(step).lower(state, jax.random.key(1)).compile().cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        out[f"{phase.name}_step"] = float(cost.get("flops", float("nan"))) if cost else float("nan")
+    return out
+
+
+def time_fn(fn, *args, repeats: int = 5) -> float:
+    jax.block_until_ready(fn(*args))
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def matmul_rates(n: int, seeds: int, batch: int, hidden: int, precisions) -> list[dict]:
+    """Measured TFLOP/s of an n x n x n matmul and of the vmapped layer shape, per matmul precision.
+    Ten matmuls are chained inside one jitted call so that launch overhead does not dominate."""
+    rows = []
+    k1, k2 = jax.random.split(jax.random.key(0))
+    shapes = {"square": ((n, n), (n, n)), "vmapped layer": ((seeds, batch, hidden), (seeds, hidden, hidden))}
+    for shape_name, (sa, sb) in shapes.items():
+        a = jax.random.normal(k1, sa, jnp.float32) / np.sqrt(sa[-1])
+        b = jax.random.normal(k2, sb, jnp.float32) / np.sqrt(sb[-2])
+        flops = 10 * 2 * np.prod(sa) * sb[-1]
+        for p in precisions:
+            def chain(a, b):
+                for _ in range(10):
+                    a = jnp.matmul(a, b)
+                return a
+            fn = jax.jit(with_matmul_precision(chain, p))
+            s = time_fn(fn, a, b)
+            rows.append({"shape": shape_name, "dims": [list(sa), list(sb)], "precision": p,
+                         "tflops": flops / s / 1e12})
+    return rows
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--throughput", default="benchmarks/results/offline_throughput.json",
+                   help="offline_throughput.py's JSON (same device), for the achieved fraction")
+    p.add_argument("--obs-dim", type=int, default=27)
+    p.add_argument("--act-dim", type=int, default=8)
+    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--critic-steps", type=int, default=100, help="N_Q of the timed iteration (weights the mix)")
+    p.add_argument("--actor-steps", type=int, default=1000, help="N_pi of the timed iteration")
+    p.add_argument("--matmul-size", type=int, default=8192)
+    p.add_argument("--seeds", type=int, default=256)
+    p.add_argument("--out", default="benchmarks/results/roofline.json")
+    p.add_argument("--tiny", action="store_true", help="a seconds-long smoke run")
+    args = p.parse_args(argv)
+    if args.tiny:
+        args.matmul_size, args.seeds, args.hidden, args.batch_size = 256, 2, [16, 16], 16
+
+    device = jax.devices()[0]
+    dev_name = "CPU" if device.platform == "cpu" else device.device_kind
+    fl = analytic_flops(args.obs_dim, args.act_dim, args.hidden, args.batch_size)
+    fx = xla_flops(args.obs_dim, args.act_dim, args.hidden, args.batch_size)
+    mix = (args.critic_steps * fl["critic_step"] + args.actor_steps * fl["actor_step"]) / (
+        args.critic_steps + args.actor_steps)
+    precisions = ["float32", "default", "bfloat16"]
+    rates = matmul_rates(args.matmul_size, args.seeds, args.batch_size, args.hidden[0], precisions)
+    result = {"device": dev_name, "jax": jax.__version__, "args": vars(args), "analytic_flops": fl,
+              "xla_flops": fx, "flops_per_update": mix, "matmul": rates, "achieved": []}
+
+    print(f"device: {dev_name}")
+    print(f"FLOPs per step (layer sizes / XLA cost analysis): critic {fl['critic_step'] / 1e6:.1f} M / "
+          f"{fx.get('critic_step', float('nan')) / 1e6:.1f} M, actor {fl['actor_step'] / 1e6:.1f} M / "
+          f"{fx.get('actor_step', float('nan')) / 1e6:.1f} M; iteration mix {mix / 1e6:.1f} M per update")
+    print(f"{'matmul shape':<14} {'precision':<10} {'TFLOP/s':>8}")
+    for r in rates:
+        print(f"{r['shape']:<14} {r['precision']:<10} {r['tflops']:>8.1f}")
+
+    if os.path.exists(args.throughput):
+        with open(args.throughput) as f:
+            tp = json.load(f)
+        if tp.get("device") != dev_name:
+            print(f"note: {args.throughput} was measured on {tp.get('device')}, not {dev_name}")
+        peak = {r["precision"]: r["tflops"] for r in rates if r["shape"] == "square"}
+        print(f"{'seeds':>6} {'mode':<24} {'seed-upd/s':>11} {'TFLOP/s':>8} {'of square-matmul peak':>22}")
+        for row in tp["rows"]:
+            if row["algorithm"] != "onail" or not row["mode"].startswith("fused"):
+                continue
+            tf = row["rate"] * mix / 1e12
+            prec = row.get("precision", "default")
+            frac = tf / peak[prec] if prec in peak else float("nan")
+            result["achieved"].append({"seeds": row["seeds"], "mode": row["mode"], "rate": row["rate"],
+                                       "tflops": tf, "fraction_of_peak": frac, "peak_precision": prec})
+            print(f"{row['seeds']:>6} {row['mode']:<24} {row['rate']:>11,.0f} {tf:>8.1f} {frac:>21.1%}")
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    atomic_write_json(args.out, result)
+    print(f"wrote {args.out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,126 @@
+"""The online CLIs' flags and setup (experiments.nail, .airl, .gail); the run loop, checkpoints, resume and
+output files are `experiments.common.drive`, shared with the offline CLIs."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import time
+
+import jax
+import numpy as np
+
+import nail_jax as nj
+from experiments.common import Experiment, add_shared_arguments, load_dataset
+from nail_jax import online
+from nail_jax.rl.sac import SACConfig
+from nail_jax.stats import mean_ci95, normalized_score
+
+DEFAULT_ENV_STEPS = {"pointmass": 100_000}  # Brax environments: 20M
+
+
+def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=f"python -m experiments.{algorithm}", description=doc,
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_shared_arguments(p)
+    p.add_argument("--env-steps", type=int, default=None,
+                   help="environment steps per seed (default 20M for Brax, 100k for pointmass)")
+    p.add_argument("--num-envs", type=int, default=128, help="parallel environments per seed")
+    p.add_argument("--rollout-length", type=int, default=8, help="vectorised env steps collected per iteration")
+    p.add_argument("--warmup-steps", type=int, default=None,
+                   help="vectorised random-action steps that seed the replay buffer (default: one iteration's)")
+    p.add_argument("--policy-steps", type=int, default=128, help="SAC gradient steps per iteration")
+    p.add_argument("--disc-steps", type=int, default=8, help="discriminator gradient steps per iteration")
+    p.add_argument("--disc-lr", type=float, default=3e-4, help="discriminator learning rate")
+    p.add_argument("--batch-size", type=int, default=256, help="SAC and discriminator minibatch size")
+    p.add_argument("--buffer-size", type=int, default=1_000_000, help="replay buffer transitions per seed")
+    p.add_argument("--actor-lr", type=float, default=3e-4, help="policy learning rate")
+    p.add_argument("--critic-lr", type=float, default=3e-4, help="soft Q learning rate")
+    p.add_argument("--gradient-penalty", type=float, default=0.0, help="discriminator gradient-penalty weight")
+    p.add_argument("--observation", choices=sorted(online.observations.BUILTIN), default="state_action",
+                   help="what the discriminator sees: (s,a), s, or (s,s')")
+    choices = online.reward_models.ESTIMATORS[algorithm]
+    if len(choices) > 1:
+        p.add_argument("--estimator", choices=list(choices), default=choices[0],
+                       help="density-ratio estimator: BCE logits or KLIEP" if algorithm == "nail"
+                       else "bce: GAIL's JS discriminator; kliep: the f-GAN reverse-KL discriminator")
+    if algorithm == "airl":
+        p.add_argument("--disentangled", action="store_true", help="nu_bar = f(s) + gamma h(s') - h(s)")
+    p.add_argument("--eval-every", type=int, default=None, help="iterations between evaluations (default: ~20 in all)")
+    p.add_argument("--transfer", action="store_true",
+                   help="afterwards, train a fresh policy on the frozen learned reward for as many env steps and "
+                        "report its true return")
+    return p
+
+
+def make_config(algorithm: str, args, env_name: str, ds) -> online.OnlineConfig:
+    env_steps = args.env_steps or DEFAULT_ENV_STEPS.get(env_name, 20_000_000)
+    per_iter = args.num_envs * args.rollout_length
+    iterations = max(1, env_steps // per_iter)
+    eval_every = args.eval_every or max(1, iterations // 20)
+    iterations = max(eval_every, iterations // eval_every * eval_every)
+    episode_length = args.episode_length or ds.metadata.get("episode_length") or nj.envs.default_episode_length(env_name)
+    sac = SACConfig(num_envs=args.num_envs, batch_size=args.batch_size, buffer_size=args.buffer_size,
+                    gamma=args.gamma, actor_lr=args.actor_lr, critic_lr=args.critic_lr, hidden=tuple(args.hidden))
+    return online.OnlineConfig(
+        algorithm=algorithm, estimator=getattr(args, "estimator", "bce"), observation=args.observation,
+        disentangled=getattr(args, "disentangled", False), iterations=iterations,
+        rollout_length=args.rollout_length,
+        warmup_steps=args.rollout_length if args.warmup_steps is None else args.warmup_steps,
+        disc_steps=args.disc_steps, disc_batch_size=args.batch_size, disc_lr=args.disc_lr,
+        disc_hidden=tuple(args.hidden), gradient_penalty_weight=args.gradient_penalty, policy_steps=args.policy_steps,
+        sac=sac, eval_every=eval_every, eval_episodes=args.eval_episodes, episode_length=int(episode_length),
+        matmul_precision=args.matmul_precision)
+
+
+def setup(algorithm: str, args) -> Experiment:
+    ds, env_name, env = load_dataset(args)
+    config = make_config(algorithm, args, env_name, ds)
+    program = online.make_program(config, env, ds)
+    expert, random_ = ds.metadata.get("expert_return_mean"), ds.metadata.get("random_return")
+    print(f"{config.iterations} iterations of {config.env_steps_per_iteration} env steps "
+          f"({config.sac.num_envs} envs x {config.rollout_length}), {config.disc_steps} discriminator and "
+          f"{config.policy_steps} policy steps each; evaluation every {config.eval_every}")
+
+    def summary(metrics, wall_s, carry):
+        last = lambda f: np.asarray(getattr(metrics, f))[:, -1]
+        env_steps = int(last("env_steps").max())
+        return {"env_steps": env_steps, "gradient_steps": int(last("gradient_steps").max()),
+                "env_steps_per_s": float(last("env_steps").sum() / wall_s),
+                "gradient_updates_per_s": float(last("gradient_steps").sum() / wall_s),
+                "final_reward_std": float(np.nanmean(last("reward_std"))),
+                "final_disc_accuracy": float(np.nanmean(last("disc_accuracy")))}
+
+    finish = None
+    if args.transfer:
+        def finish(carry, out):
+            transfer = online.make_transfer(config, env, ds)
+            fn = jax.jit(jax.vmap(transfer))
+            keys = jax.random.split(jax.random.key(args.seed + 1), args.num_seeds)
+            frozen = (carry.disc_params, carry.pi_tilde_params)
+            t0 = time.perf_counter()
+            compiled = fn.lower(keys, frozen).compile()
+            compile_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            _, m = jax.block_until_ready(compiled(keys, frozen))
+            run_s = time.perf_counter() - t0
+            final = np.asarray(m.stochastic_return)[:, -1]
+            norm = normalized_score(final, expert, random_)
+            curve = [[float(x) for x in row] for row in np.asarray(m.stochastic_return)]
+            print(f"reward transfer: fresh policy on the frozen learned reward reached {mean_ci95(final)[0]:.2f} "
+                  f"(normalised {mean_ci95(norm)[0]:.3f}); run {run_s:.1f} s + compile {compile_s:.1f} s")
+            return {"transfer": {"per_seed_final_return": final.tolist(), "final_return_mean": mean_ci95(final)[0],
+                                 "final_return_ci95": mean_ci95(final)[1], "normalized_score": mean_ci95(norm)[0],
+                                 "normalized_score_ci95": mean_ci95(norm)[1], "returns_per_eval": curve,
+                                 "env_steps": np.asarray(m.env_steps)[0].tolist(),
+                                 "wall_time_s": run_s, "compile_time_s": compile_s}}
+
+    cfg = dataclasses.asdict(config)
+    cfg["observation"] = str(config.observation)
+    return Experiment(program, ds, env_name, cfg, online.OnlineMetrics, "env_steps", summary, finish)
+
+
+def main(algorithm: str, doc: str, argv=None) -> int:
+    from experiments.common import run
+
+    return run(algorithm, doc, argv, parser=build_parser(algorithm, doc), setup=setup)

@@ -1,0 +1,6 @@
+"""Online imitation: NAIL (Algorithm 1), AIRL (as NAIL's instance) and GAIL / f-GAN reverse KL, with
+rollouts, ratio estimation and soft policy improvement in one compiled program."""
+from nail_jax.online.observations import Observation, make_observation
+from nail_jax.online.reward_models import RewardModel, Samples, make_reward_model
+from nail_jax.online.train import (ExpertData, OnlineCarry, OnlineConfig, OnlineMetrics, OnlineProgram, make_program,
+                                   make_train, make_transfer)

@@ -1,0 +1,168 @@
+"""The learned rewards of the online methods: NAIL (Algorithm 1), AIRL (NAIL's instance, Corollary
+AIRLisNAIL) and the adversarial GAIL / f-GAN reverse-KL baselines, as one interface.
+
+Each model has a density-ratio estimator (discriminator) trained on expert against agent observations
+o = phi(s, a, s'), and a reward that the policy step maximises; the policy step is soft actor-critic, which
+adds -alpha log pi itself (or -alpha (log pi - log pi~) when the model has a prior):
+
+  nail / bce    D(o) ~ log q/p~ (Eq. dre_classification)        r = D(o), prior pi~          alpha = 1
+  nail / kliep  nu(o) ~ log p~/q (Eq. fgan_rkl_objective)       r = -nu(o), prior pi~        alpha = 1
+  airl          logits nu_bar(o) - log pi~(a|s) (Eq. airl_disc)  r = nu_bar(o) (~ r_lb)       alpha = 1
+  gail / bce    D(o), JS-GAN (Eq. GAN)                           r = -log(1 - sigmoid D)     alpha tuned
+  gail / kliep  nu(o), f-GAN reverse KL                          r = -1 - nu(o)              alpha tuned
+
+NAIL's objective E_{p^pi}[r_lb - log pi] with r_lb = r_adv + log pi~ (Eq. lb_objective) is optimised as
+E_{p^pi}[r_adv - (log pi - log pi~)]: by Lemma Q_relations the two soft Q-functions differ by exactly
+log pi~(a|s), so the policies and their improvement are identical, but log pi~ is then evaluated only at
+actions of the current policy instead of at old replay actions, where a narrow pi~ gives rewards of -100s.
+`lower_bound_reward` gives r_lb itself for reporting. pi~ is the frozen snapshot of the policy that produced
+the agent samples. AIRL's `disentangled` option
+uses nu_bar(s, s') = f(s) + gamma h(s') - h(s), whose f(s) is the reward meant to transfer.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from nail_jax import distributions, losses, networks
+from nail_jax.errors import ConfigError, describe
+from nail_jax.online.observations import Observation
+
+Array = jax.Array
+
+ESTIMATORS = {"nail": ("bce", "kliep"), "airl": ("bce",), "gail": ("bce", "kliep")}
+
+
+class Samples(NamedTuple):
+    """A batch of transitions with raw (unnormalised) states: obs [B, S], action [B, A], next_obs [B, S],
+    terminated [B]."""
+
+    obs: Array
+    action: Array
+    next_obs: Array
+    terminated: Array
+
+
+class RewardModel(NamedTuple):
+    name: str
+    init: Callable[[Array], Any]  # key -> discriminator params
+    loss: Callable[..., tuple[Array, dict]]  # (params, expert, agent, pi_tilde_params, key) -> (loss, metrics)
+    reward: Callable[[Any, Samples, Any], Array]  # (params, samples, pi_tilde_params) -> r [B], the policy's reward
+    transfer_reward: Callable[[Any, Samples, Any], Array]  # the frozen reward a fresh policy is trained on
+    entropy_alpha: float | None  # SAC's fixed alpha (1: the entropy-regularised objective) or None (tuned)
+    log_prior: Callable[[Any, Array, Array], Array] | None  # (pi_tilde_params, obs, action) -> log pi~, or None
+    lower_bound_reward: Callable[[Any, Samples, Any], Array]  # r_lb (NAIL, AIRL) or the adversarial reward
+
+
+def check(algorithm: str, estimator: str, disentangled: bool) -> None:
+    if algorithm not in ESTIMATORS:
+        raise ConfigError(describe("algorithm", f"one of {sorted(ESTIMATORS)}", repr(algorithm), "pass 'nail'"))
+    if estimator not in ESTIMATORS[algorithm]:
+        raise ConfigError(describe("estimator", f"one of {ESTIMATORS[algorithm]} for {algorithm}", repr(estimator),
+                                   f"pass estimator='{ESTIMATORS[algorithm][0]}'"))
+    if disentangled and algorithm != "airl":
+        raise ConfigError(describe("disentangled", "False unless algorithm='airl'", disentangled,
+                                   "drop the disentangled option or use algorithm='airl'"))
+
+
+def make_reward_model(algorithm: str, estimator: str, observation: Observation, policy: networks.TanhGaussianPolicy,
+                      obs_mean: Array, obs_std: Array, obs_dim: int, act_dim: int, hidden=(256, 256),
+                      gamma: float = 0.99, disentangled: bool = False,
+                      gradient_penalty_weight: float = 0.0) -> RewardModel:
+    """The reward model of `algorithm` (see the module table). The discriminator sees states standardised
+    with the expert statistics (obs_mean, obs_std [S]); pi~ sees raw states, as the policy does."""
+    check(algorithm, estimator, disentangled)
+    norm = lambda s: (s - obs_mean) / obs_std
+
+    def log_prior(pi_tilde_params, obs: Array, action: Array) -> Array:
+        return distributions.log_prob(action, *policy.apply(pi_tilde_params, obs))
+
+    def log_pi_tilde(pi_tilde_params, b: Samples) -> Array:
+        return log_prior(pi_tilde_params, b.obs, b.action)
+
+    if disentangled:
+        net = networks.DisentangledReward(gamma, tuple(hidden))
+        S = obs_dim
+
+        def init(key):
+            z = jnp.zeros((1, obs_dim))
+            return net.init(key, z, z, jnp.zeros(1, bool))
+
+        def nu(params, b: Samples) -> Array:
+            return net.apply(params, norm(b.obs), norm(b.next_obs), b.terminated)[0]
+
+        def gp_input(b: Samples) -> Array:
+            return jnp.concatenate([norm(b.obs), norm(b.next_obs)], -1)
+
+        def nu_single(params, x):  # one gp_input row -> nu_bar, not terminated
+            return net.apply(params, x[None, :S], x[None, S:], jnp.zeros(1, bool))[0][0]
+
+        def state_reward(params, b: Samples) -> Array:
+            return net.apply(params, norm(b.obs), norm(b.next_obs), b.terminated)[1]
+    else:
+        net = networks.Discriminator(tuple(hidden))
+        o_dim = observation.fn(jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)), jnp.zeros((1, obs_dim))).shape[-1]
+
+        def init(key):
+            return net.init(key, jnp.zeros((1, o_dim)))
+
+        def gp_input(b: Samples) -> Array:
+            return observation.fn(norm(b.obs), b.action, norm(b.next_obs))
+
+        def nu(params, b: Samples) -> Array:
+            return net.apply(params, gp_input(b))
+
+        def nu_single(params, x):
+            return net.apply(params, x[None])[0]
+
+        state_reward = nu
+
+    def penalty(params, expert: Samples, agent: Samples, key):
+        if gradient_penalty_weight <= 0.0:
+            return 0.0
+        return gradient_penalty_weight * losses.gradient_penalty(lambda x: nu_single(params, x), gp_input(expert),
+                                                                  gp_input(agent), key)
+
+    airl = algorithm == "airl"
+    kliep = estimator == "kliep"
+
+    def loss(params, expert: Samples, agent: Samples, pi_tilde_params, key):
+        le, la = nu(params, expert), nu(params, agent)
+        if airl:  # logits nu_bar - log pi~, Eq. airl_disc
+            le = losses.airl_logits(le, log_pi_tilde(pi_tilde_params, expert))
+            la = losses.airl_logits(la, log_pi_tilde(pi_tilde_params, agent))
+        if kliep:
+            obj = losses.kliep_loss(la, le)
+            acc = 0.5 * (jnp.mean(le < 0) + jnp.mean(la > 0))  # nu ~ log p/q: expert below 0, agent above
+        else:
+            obj = losses.bce_discriminator_loss(le, la)
+            acc = 0.5 * (jnp.mean(le > 0) + jnp.mean(la < 0))
+        total = obj + penalty(params, expert, agent, key)
+        return total, {"objective": obj, "accuracy": acc}
+
+    if algorithm == "nail":
+        sign = -1.0 if kliep else 1.0  # KLIEP's nu estimates log p/q: the log-ratio log q/p is -nu
+
+        def reward(params, b: Samples, pi_tilde_params):  # r_adv; the log pi~ of r_lb enters as the prior
+            return sign * nu(params, b)
+
+        def r_lb(params, b: Samples, pi_tilde_params):
+            return losses.lower_bound_reward(sign * nu(params, b), log_pi_tilde(pi_tilde_params, b))
+
+        return RewardModel("nail", init, loss, reward, reward, 1.0, log_prior, r_lb)
+    if airl:
+        def reward(params, b: Samples, pi_tilde_params):  # nu_bar ~ r_lb; SAC adds the -log pi
+            return nu(params, b)
+
+        def transfer(params, b: Samples, pi_tilde_params):
+            return state_reward(params, b)
+
+        return RewardModel("airl", init, loss, reward, transfer, 1.0, None, reward)
+
+    def reward(params, b: Samples, pi_tilde_params):
+        v = nu(params, b)
+        return losses.fgan_rkl_reward(v) if kliep else losses.gail_reward(v)
+
+    return RewardModel("gail", init, loss, reward, reward, None, None, reward)

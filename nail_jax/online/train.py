@@ -1,0 +1,298 @@
+"""`make_train(config, env, demos) -> train(key)` for online NAIL (Algorithm 1), AIRL and GAIL.
+
+One iteration, all on the device inside one compiled program:
+  1. collect `rollout_length` steps of `num_envs` environments with the current policy (`lax.scan` over
+     steps, `vmap` over environments), stored in the device-resident replay buffer;
+  2. pi~ <- pi: the frozen snapshot of the policy that produced those samples;
+  3. `disc_steps` discriminator steps, expert minibatches against minibatches of the fresh samples;
+  4. `policy_steps` soft actor-critic steps on the buffer, with the reward of the frozen discriminator and
+     pi~ (NAIL's r_lb = log phi~ + log pi~, as r_adv with a KL(pi || pi~) term; AIRL's nu_bar; GAIL's
+     reward), see `reward_models`.
+
+`jax.jit(jax.vmap(train))(keys)` runs one seed per key. Reward transfer (`make_transfer`) runs the same
+iteration with the reward frozen and a fresh policy, and reports that policy's true return.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from nail_jax import data as data_lib
+from nail_jax import envs as envs_lib
+from nail_jax.errors import ConfigError, describe
+from nail_jax.online import observations as obs_lib
+from nail_jax.online.reward_models import RewardModel, Samples, make_reward_model
+from nail_jax.precision import check_matmul_precision, with_matmul_precision
+from nail_jax.rl import sac as sac_lib
+from nail_jax.rl.vec_env import Transition
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class OnlineConfig:
+    """An online imitation experiment. `sac` holds the policy step's settings (its `num_envs` parallel
+    environments, buffer, learning rates); `policy_steps` overrides its updates per iteration."""
+
+    algorithm: str = "nail"  # "nail" | "airl" | "gail"
+    estimator: str = "bce"  # nail: "bce" | "kliep"; gail: "bce" (JS) | "kliep" (f-GAN reverse KL); airl: "bce"
+    observation: Any = "state_action"  # "state_action" | "state" | "state_transition" | fn(obs, action, next_obs)
+    disentangled: bool = False  # AIRL's nu_bar = f(s) + gamma h(s') - h(s)
+    iterations: int = 100
+    rollout_length: int = 50  # vectorised env steps per iteration: rollout_length * num_envs transitions
+    warmup_steps: int = 50  # vectorised random-action steps that seed the buffer
+    disc_steps: int = 50
+    disc_batch_size: int = 256
+    disc_lr: float = 3e-4
+    disc_hidden: tuple = (256, 256)
+    gradient_penalty_weight: float = 0.0
+    policy_steps: int = 800  # SAC gradient steps per iteration
+    sac: sac_lib.SACConfig = sac_lib.SACConfig()
+    eval_every: int = 1
+    eval_episodes: int = 10
+    episode_length: int = 1000
+    matmul_precision: str = "default"
+
+    @property
+    def env_steps_per_iteration(self) -> int:
+        return self.rollout_length * self.sac.num_envs
+
+
+class ExpertData(NamedTuple):
+    """Raw expert transitions on the device ([N, S], [N, A], [N, S], [N]) and their state statistics."""
+
+    obs: Array
+    action: Array
+    next_obs: Array
+    terminated: Array
+    obs_mean: Array
+    obs_std: Array
+
+
+class OnlineCarry(NamedTuple):
+    sac: sac_lib.SACState
+    disc_params: Any
+    disc_opt: Any
+    pi_tilde_params: Any
+    key: Array
+
+
+class OnlineMetrics(NamedTuple):
+    env_steps: Array
+    gradient_steps: Array  # policy (SAC) gradient steps
+    stochastic_return: Array
+    deterministic_return: Array
+    disc_loss_before: Array  # discriminator objective on the fresh samples, before this iteration's steps
+    disc_loss_after: Array  # ... and after them (NaN in reward transfer)
+    disc_accuracy: Array
+    reward_expert: Array  # mean learned reward on expert transitions
+    reward_agent: Array  # mean learned reward on the fresh agent transitions
+    reward_std: Array  # its spread over those agent transitions: ~0 means the reward has gone constant
+    q_loss: Array
+    alpha: Array
+    entropy: Array
+
+
+def check_config(config: OnlineConfig) -> None:
+    check_matmul_precision(config.matmul_precision)
+    for f in ("iterations", "rollout_length", "disc_steps", "disc_batch_size", "policy_steps", "eval_every",
+              "eval_episodes", "episode_length"):
+        v = getattr(config, f)
+        if not (isinstance(v, int) and v >= 1):
+            raise ConfigError(describe(f, "a positive integer", v, f"pass {f} >= 1"))
+    if not (isinstance(config.warmup_steps, int) and config.warmup_steps >= 0):
+        raise ConfigError(describe("warmup_steps", "a non-negative integer", config.warmup_steps, "pass 0 or more"))
+    if config.iterations % config.eval_every:
+        raise ConfigError(describe("eval_every", f"a divisor of iterations={config.iterations}", config.eval_every,
+                                   "choose iterations as a multiple of eval_every"))
+    if config.disc_lr <= 0:
+        raise ConfigError(describe("disc_lr", "a positive learning rate", config.disc_lr, "pass e.g. 3e-4"))
+
+
+def expert_data(dataset: data_lib.Dataset, act_dim: int) -> ExpertData:
+    """Device arrays of the demonstrations; missing actions (state-only imitation) become NaN, so that any
+    accidental use of them shows up as NaN rather than as silently wrong zeros."""
+    t = dataset.transitions
+    norm = data_lib.Normalizer.from_dataset(dataset)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    action = jnp.full((t.obs.shape[0], act_dim), jnp.nan) if t.action is None else f32(t.action)
+    return ExpertData(f32(t.obs), action, f32(t.next_obs), jnp.asarray(t.terminated, bool),
+                      f32(norm.mean), f32(norm.std))
+
+
+class OnlineProgram(NamedTuple):
+    """init(key, data) -> (carry, metrics); chunk(carry, data) -> (carry, metrics), num_chunks times (each
+    chunk = eval_every iterations, then an evaluation). The same shape as the offline TrainProgram, so
+    one CLI driver serves both."""
+
+    init: Callable
+    chunk: Callable
+    num_chunks: int
+    data: ExpertData
+    normalizer: data_lib.Normalizer
+    algorithm: Any  # exposes .policy (act_dim, hidden)
+    config: OnlineConfig
+    reward_model: RewardModel
+    sac: sac_lib.SAC
+    iteration: Callable  # (carry, data) -> (carry, stats): one iteration without evaluation (benchmarks)
+
+    def policy_params(self, carry: OnlineCarry):
+        return carry.sac.policy_params
+
+
+def _sample(x: ExpertData | Transition, key: Array, n: int) -> Samples:
+    i = jax.random.randint(key, (n,), 0, x.obs.shape[0])
+    return Samples(x.obs[i], x.action[i], x.next_obs[i], x.terminated[i])
+
+
+def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: bool = False) -> OnlineProgram:
+    """The init/chunk pieces of `make_train` (transfer=False) or of `make_transfer` (transfer=True, where
+    init takes (key, data, frozen) with frozen = (disc_params, pi_tilde_params) of a finished run)."""
+    check_config(config)
+    obs_model = obs_lib.make_observation(config.observation)
+    # AIRL's logits need log pi~ at the expert's actions; the other methods read them only through o.
+    needs_actions = obs_model.uses_action or config.algorithm == "airl"
+    data_lib.validate(demos, env.observation_size, env.action_size, "demonstrations", require_actions=needs_actions)
+    d = expert_data(demos, env.action_size)
+    obs_dim, act_dim = env.observation_size, env.action_size
+    policy = sac_lib.make_policy(config.sac, act_dim)
+    model = make_reward_model(config.algorithm, config.estimator, obs_model, policy, d.obs_mean, d.obs_std,
+                              obs_dim, act_dim, config.disc_hidden, config.sac.gamma, config.disentangled,
+                              config.gradient_penalty_weight)
+    # NAIL and AIRL solve the entropy-regularised problem E[r - log pi] exactly (alpha = 1); GAIL tunes alpha.
+    alpha = config.sac.fixed_alpha if model.entropy_alpha is None else model.entropy_alpha
+    sac_cfg = dataclasses.replace(config.sac, episode_length=config.episode_length,
+                                  updates_per_iteration=config.policy_steps, fixed_alpha=alpha)
+    reward_of = model.transfer_reward if transfer else model.reward
+
+    def reward_fn(b: Transition, aux):
+        disc_params, pi_tilde = aux
+        return reward_of(disc_params, Samples(b.obs, b.action, b.next_obs, b.terminated), pi_tilde)
+
+    log_prior_fn = None
+    if model.log_prior is not None:
+        def log_prior_fn(obs, action, aux):
+            return model.log_prior(aux[1], obs, action)
+
+    sac = sac_lib.make_sac(sac_cfg, env, reward_fn, log_prior_fn)
+    disc_opt = optax.adam(config.disc_lr)
+    identity = data_lib.Normalizer(jnp.zeros(obs_dim), jnp.ones(obs_dim))  # the policy sees raw states
+    nan = jnp.full((), jnp.nan)
+
+    def evaluate(params, key):
+        r = envs_lib.evaluate(env, policy.apply, params, identity, key, config.eval_episodes, config.episode_length)
+        return r.stochastic_return, r.deterministic_return
+
+    def fresh_sac(key):
+        state = sac.init(key)
+        if config.warmup_steps:
+            state = jax.lax.scan(lambda s, _: (sac.collect(s, random_actions=True)[0], None), state, None,
+                                 length=config.warmup_steps)[0]
+        return state
+
+    def iteration(carry: OnlineCarry, dd: ExpertData):
+        k_disc, k_r, k_next = jax.random.split(carry.key, 3)
+        s, segment = jax.lax.scan(lambda s, _: sac.collect(s), carry.sac, None, length=config.rollout_length)
+        agent = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), segment)  # [T * N, ...]
+        disc_params, disc_state, pi_tilde = carry.disc_params, carry.disc_opt, carry.pi_tilde_params
+        B = config.disc_batch_size
+
+        def disc_loss(p, k):
+            k_e, k_a, k_gp = jax.random.split(k, 3)
+            return model.loss(p, _sample(dd, k_e, B), _sample(agent, k_a, B), pi_tilde, k_gp)
+
+        if transfer:
+            before = after = acc = nan
+        else:
+            pi_tilde = s.policy_params  # Algorithm 1: the ratio is estimated for the policy that sampled
+            before = disc_loss(disc_params, k_disc)[1]["objective"]
+
+            def disc_step(c, k):
+                p, o = c
+                (_, m), g = jax.value_and_grad(disc_loss, has_aux=True)(p, k)
+                u, o = disc_opt.update(g, o, p)
+                return (optax.apply_updates(p, u), o), m
+
+            (disc_params, disc_state), dm = jax.lax.scan(disc_step, (disc_params, disc_state),
+                                                         jax.random.split(k_disc, config.disc_steps))
+            after, acc = disc_loss(disc_params, k_disc)[1]["objective"], dm["accuracy"][-1]
+        s, sm = sac.update(s, (disc_params, pi_tilde))
+        k_re, k_ra = jax.random.split(k_r)
+        r_e = reward_of(disc_params, _sample(dd, k_re, B), pi_tilde)
+        r_a = reward_of(disc_params, _sample(agent, k_ra, B), pi_tilde)
+        stats = (before, after, acc, r_e.mean(), r_a.mean(), r_a.std(), sm["q_loss"], sm["alpha"], sm["entropy"])
+        return OnlineCarry(s, disc_params, disc_state, pi_tilde, k_next), stats
+
+    def metrics(carry: OnlineCarry, key, stats=None):
+        r_s, r_d = evaluate(carry.sac.policy_params, key)
+        stats = (nan,) * 9 if stats is None else stats
+        iterations_done = (carry.sac.env_steps - config.warmup_steps * sac_cfg.num_envs) // config.env_steps_per_iteration
+        return OnlineMetrics(carry.sac.env_steps, iterations_done * config.policy_steps, r_s, r_d, *stats)
+
+    def init(key, dd: ExpertData, frozen=None):
+        k_sac, k_disc, k_eval, k_carry = jax.random.split(key, 4)
+        s = fresh_sac(k_sac)
+        if frozen is None:
+            disc_params = model.init(k_disc)
+            pi_tilde = s.policy_params
+        else:
+            disc_params, pi_tilde = frozen
+        carry = OnlineCarry(s, disc_params, disc_opt.init(disc_params), pi_tilde, k_carry)
+        return carry, metrics(carry, k_eval)
+
+    def chunk(carry: OnlineCarry, dd: ExpertData):
+        k_eval, k_next = jax.random.split(carry.key)
+        carry, stats = jax.lax.scan(lambda c, _: iteration(c, dd), carry._replace(key=k_next), None,
+                                    length=config.eval_every)
+        stats = jax.tree.map(lambda x: x[-1], stats)
+        return carry, metrics(carry, k_eval, stats)
+
+    init = with_matmul_precision(init, config.matmul_precision)
+    chunk = with_matmul_precision(chunk, config.matmul_precision)
+    return OnlineProgram(init, chunk, config.iterations // config.eval_every, d, identity, sac, config, model, sac,
+                         with_matmul_precision(iteration, config.matmul_precision))
+
+
+def _fuse(program: OnlineProgram) -> Callable:
+    def run(key, frozen=None):
+        carry, m0 = program.init(key, program.data, frozen)
+        carry, ms = jax.lax.scan(lambda c, _: program.chunk(c, program.data), carry, None, length=program.num_chunks)
+        return carry, jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), m0, ms)
+
+    return run
+
+
+def make_train(config: OnlineConfig, env, demos: data_lib.Dataset) -> Callable:
+    """A pure `train(key) -> (final OnlineCarry, OnlineMetrics)` of a whole online run.
+
+    The metrics have a leading axis of 1 + iterations / eval_every evaluation points (the first before any
+    training). `jax.jit(jax.vmap(train))(keys)` runs one seed per key; seed i of a vmapped run equals seed i
+    run alone. The expert data is closed over as device constants.
+    """
+    program = make_program(config, env, demos)
+    run = _fuse(program)
+
+    def train(key: Array):
+        return run(key)
+
+    train.program = program
+    return train
+
+
+def make_transfer(config: OnlineConfig, env, demos: data_lib.Dataset) -> Callable:
+    """Reward transfer (the IRL claim): `transfer(key, frozen) -> (carry, metrics)` trains a fresh policy
+    from scratch, with the same soft actor-critic step, on the frozen learned reward of a finished run,
+    frozen = (carry.disc_params, carry.pi_tilde_params): AIRL's nu_bar (or f(s) when disentangled), NAIL's
+    r_lb with its frozen pi~, GAIL's reward. Its metrics report the new policy's true return."""
+    program = make_program(config, env, demos, transfer=True)
+    run = _fuse(program)
+
+    def transfer(key: Array, frozen):
+        return run(key, frozen)
+
+    transfer.program = program
+    return transfer

@@ -1,0 +1,178 @@
+"""Online NAIL / AIRL / GAIL: the ratio estimators' optima, tiny end-to-end runs on the pure-JAX point mass
+that must improve both the discriminator objective and the imitation return, vmap = loop over seeds,
+true terminal observations in the replay buffer, state-only imitation without expert actions, and the CLI
+with reward transfer."""
+import json
+
+import jax
+import jax.flatten_util
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import nail_jax as nj
+from nail_jax import online
+from nail_jax.online.observations import Observation
+from nail_jax.online.reward_models import Samples, make_reward_model
+from nail_jax.rl.sac import SACConfig
+from tests.test_rl import CounterEnv
+
+TINY_SAC = SACConfig(num_envs=8, batch_size=128, buffer_size=20_000, hidden=(64, 64))
+
+
+def tiny_config(algorithm, iterations=40, **kw):
+    base = dict(algorithm=algorithm, iterations=iterations, rollout_length=25, warmup_steps=25, disc_steps=20,
+                disc_batch_size=128, policy_steps=100, episode_length=100, eval_every=10, eval_episodes=10,
+                disc_hidden=(64, 64), sac=TINY_SAC)
+    base.update(kw)
+    return online.OnlineConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def pointmass():
+    return nj.envs.make_env("pointmass"), nj.load_demos("pointmass")
+
+
+def _fit(model, expert, agent, steps=1500, lr=3e-3):
+    params = model.init(jax.random.key(0))
+    opt = optax.adam(lr)
+
+    @jax.jit
+    def step(c, k):
+        p, o = c
+        g = jax.grad(lambda p: model.loss(p, expert, agent, None, k)[0])(p)
+        u, o = opt.update(g, o, p)
+        return (optax.apply_updates(p, u), o), None
+
+    (params, _), _ = jax.lax.scan(step, (params, opt.init(params)), jax.random.split(jax.random.key(1), steps))
+    return params
+
+
+@pytest.mark.parametrize("estimator", ["bce", "kliep"])
+def test_ratio_estimators_reach_the_log_density_ratio(estimator):
+    """Expert q = N(0, 1), agent p = N(1, 1) in one dimension: log q/p (o) = 0.5 - o. NAIL's reward r_adv is
+    the estimated log q/p whichever estimator (BCE logits, Eq. dre_classification; KLIEP's -nu, Eq.
+    fgan_rkl_objective) learned it."""
+    n = 4096
+    k1, k2 = jax.random.split(jax.random.key(0))
+    e = jax.random.normal(k1, (n, 1))
+    a = 1.0 + jax.random.normal(k2, (n, 1))
+    z = jnp.zeros((n, 1))
+    expert, agent = Samples(e, z, e, jnp.zeros(n, bool)), Samples(a, z, a, jnp.zeros(n, bool))
+    obs_model = Observation(lambda s, act, s2: s, False, "state")
+    model = make_reward_model("nail", estimator, obs_model, None, jnp.zeros(1), jnp.ones(1), 1, 1, hidden=(32, 32))
+    params = _fit(model, expert, agent)
+    grid = jnp.linspace(-1.0, 2.0, 7)[:, None]
+    s = Samples(grid, jnp.zeros((7, 1)), grid, jnp.zeros(7, bool))
+    r_adv = model.reward(params, s, None)
+    np.testing.assert_allclose(r_adv, 0.5 - grid[:, 0], atol=0.35)
+    gail = make_reward_model("gail", estimator, obs_model, None, jnp.zeros(1), jnp.ones(1), 1, 1, hidden=(32, 32))
+    r = gail.reward(params, s, None)  # the adversarial rewards of the same ratio
+    want = jax.nn.softplus(0.5 - grid[:, 0]) if estimator == "bce" else -1.0 - (grid[:, 0] - 0.5)
+    np.testing.assert_allclose(r, want, atol=0.4)
+
+
+def _assert_learns(m, demos):
+    expert, random_ = demos.metadata["expert_return_mean"], demos.metadata["random_return"]
+    score = nj.stats.normalized_score(np.asarray(m.stochastic_return), expert, random_)  # [seeds, evals]
+    assert np.all(np.isfinite(score))
+    assert np.all(score[:, -1] > score[:, 0] + 0.5), score
+    assert score[:, -1].mean() > 0.4, score  # random = 0, expert = 1; the first evaluation is about -2
+    before, after = np.asarray(m.disc_loss_before)[:, 1:], np.asarray(m.disc_loss_after)[:, 1:]
+    assert np.all(np.isfinite(after))
+    assert np.mean(after) < np.mean(before), (before, after)  # each iteration's steps lower its objective
+
+
+@pytest.mark.parametrize("algorithm", ["nail", "airl", "gail"])
+def test_online_algorithm_improves_discriminator_and_return(algorithm, pointmass):
+    env, demos = pointmass
+    train = online.make_train(tiny_config(algorithm), env, demos)
+    keys = jax.random.split(jax.random.key(0), 2)
+    carry, m = jax.jit(jax.vmap(train))(keys)
+    _assert_learns(m, demos)
+    assert np.all(np.asarray(m.env_steps)[:, -1] == 25 * 8 * 41)
+    if algorithm != "gail":
+        assert np.all(np.asarray(m.alpha)[:, 1:] == 1.0)  # NAIL's and AIRL's objectives have alpha = 1 exactly
+
+
+def test_vmapped_seeds_equal_seeds_run_alone(pointmass):
+    """Over a short horizon (RL amplifies float rounding chaotically over long runs, so compare early)."""
+    env, demos = pointmass
+    train = online.make_train(tiny_config("nail", iterations=2, eval_every=2, policy_steps=10), env, demos)
+    keys = jax.random.split(jax.random.key(3), 2)
+    carry, m = jax.jit(jax.vmap(train))(keys)
+    carry1, m1 = jax.jit(train)(keys[1])
+    flat = lambda t: jax.flatten_util.ravel_pytree(t)[0]
+    seed1 = lambda t: flat(jax.tree.map(lambda x: x[1], t))
+    np.testing.assert_allclose(flat(carry1.disc_params), seed1(carry.disc_params), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(flat(carry1.sac.policy_params), seed1(carry.sac.policy_params), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(m1.stochastic_return, m.stochastic_return[1], rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.parametrize("kw", [
+    dict(algorithm="nail", estimator="kliep", observation="state_transition", gradient_penalty_weight=1.0),
+    dict(algorithm="airl", disentangled=True),
+    dict(algorithm="gail", estimator="kliep", observation="state"),
+], ids=["nail-kliep-transition-gp", "airl-disentangled", "gail-rkl-state-no-actions"])
+def test_online_variants_run_and_stay_finite(kw, pointmass):
+    env, demos = pointmass
+    if kw.get("observation") == "state":
+        t = demos.transitions
+        demos = nj.Dataset(t._replace(action=None), demos.metadata)  # state-only: no expert actions at all
+    cfg = tiny_config(iterations=4, eval_every=2, **kw)
+    carry, m = jax.jit(online.make_train(cfg, env, demos))(jax.random.key(0))
+    for f in ("stochastic_return", "q_loss", "reward_agent", "reward_expert"):
+        assert np.all(np.isfinite(np.asarray(getattr(m, f))[1:])), f
+    assert np.all(np.isfinite(jax.flatten_util.ravel_pytree(carry.disc_params)[0]))
+
+
+def test_airl_needs_expert_actions(pointmass):
+    env, demos = pointmass
+    demos = nj.Dataset(demos.transitions._replace(action=None), demos.metadata)
+    with pytest.raises(nj.DatasetError, match="observation='state'"):
+        online.make_train(tiny_config("airl", observation="state"), env, demos)
+    with pytest.raises(nj.ConfigError, match="estimator"):
+        online.make_train(tiny_config("airl", estimator="kliep"), env, nj.load_demos("pointmass"))
+
+
+def test_true_terminal_observation_reaches_the_buffer_and_the_discriminator():
+    """CounterEnv terminates at t = 3: the stored s' of the terminal step must be the real 103, not the
+    auto-reset 100, and it must be marked terminated (no bootstrap), not truncated."""
+    env = CounterEnv(end=3)
+    obs = np.stack([np.arange(100.0, 104.0)] * 4)[..., None]  # 4 expert episodes: 100 -> 103, terminated
+    demos = nj.data.from_trajectories(obs, np.zeros((4, 3, 1)), terminated_last=np.ones(4, bool))
+    cfg = tiny_config("nail", iterations=1, eval_every=1, rollout_length=7, warmup_steps=0, disc_steps=2,
+                      policy_steps=2, episode_length=50, eval_episodes=1,
+                      sac=SACConfig(num_envs=2, batch_size=8, buffer_size=64, hidden=(8,)))
+    carry, _ = jax.jit(online.make_train(cfg, env, demos))(jax.random.key(0))
+    buf = carry.sac.buffer
+    n = int(buf.size)
+    term = np.asarray(buf.data.terminated[:n])
+    nxt, cur = np.asarray(buf.data.next_obs[:n, 0]), np.asarray(buf.data.obs[:n, 0])
+    assert term.sum() == 4  # 7 steps of 2 envs: each env terminates at steps 3 and 6
+    np.testing.assert_array_equal(nxt[term], 103.0)
+    np.testing.assert_array_equal(nxt, cur + 1.0)  # every stored s' is the real successor
+    assert not np.asarray(buf.data.truncated[:n]).any()
+
+
+def test_online_cli_writes_outputs_with_reward_transfer(tmp_path):
+    from experiments.online_common import main
+
+    out = tmp_path / "run"
+    rc = main("airl", "", ["--env=pointmass", "--num-seeds=2", "--env-steps=4000", "--num-envs=8",
+                           "--rollout-length=25", "--policy-steps=50", "--disc-steps=10", "--hidden", "32", "32",
+                           "--batch-size=64", "--buffer-size=5000", "--eval-every=10", "--eval-episodes=4",
+                           f"--output-dir={out}", "--transfer", "--disentangled"])
+    assert rc == 0
+    for f in ("config.json", "metrics.csv", "curve.png", "summary.json", "policy.msgpack"):
+        assert (out / f).stat().st_size > 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["env_steps"] == 200 * 21 and s["env_steps_per_s"] > 0 and s["gradient_updates_per_s"] > 0
+    assert len(s["transfer"]["per_seed_final_return"]) == 2
+    assert np.all(np.isfinite(s["transfer"]["per_seed_final_return"]))
+    header = (out / "metrics.csv").read_text().splitlines()[0]
+    assert header.startswith("algorithm,env,seed,eval_index,env_steps,gradient_steps,return_stochastic")
+    act = nj.io.load_policy(str(out / "policy.msgpack"), seed_index=0)
+    a = act(np.zeros(4, np.float32), jax.random.key(0))
+    assert a.shape == (2,) and np.all(np.abs(a) <= 1)
