@@ -5,8 +5,8 @@ over the number of parallel environments and of vmapped seeds, with compile time
     python benchmarks/online_throughput.py                   # Brax ant (MJX), prints a table, writes JSON
     python benchmarks/online_throughput.py --tiny            # seconds on a CPU, on the point mass (tests)
 
-Each row also times the rollout alone (one discriminator and one policy step per iteration), which bounds
-the environment throughput. A measurement, never a test: it asserts nothing about speed.
+Each configuration is also timed as rollout alone (one discriminator and one policy step per iteration),
+which bounds the environment throughput (not in --tiny mode). A measurement, never a test: it asserts nothing about speed.
 """
 from __future__ import annotations
 
@@ -91,7 +91,7 @@ def main(argv=None):
     for name in args.algorithms:
         for num_envs in args.num_envs:
             for seeds in args.seeds:
-                for rollout_only in (False, True):
+                for rollout_only in (False,) if args.tiny else (False, True):
                     cfg = make_config(name, num_envs, args, rollout_only)
                     compile_s, sec = time_iterations(cfg, env, demos, seeds, args.repeats)
                     env_steps = seeds * cfg.iterations * cfg.env_steps_per_iteration

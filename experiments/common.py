@@ -51,6 +51,10 @@ def add_shared_arguments(p: argparse.ArgumentParser) -> None:
                    help="matmul input precision; parameters stay float32 (default: the backend's, TF32 on H100)")
     p.add_argument("--output-dir", default=None, help="run folder (default runs/<algorithm>-<env>)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run in --output-dir")
+    p.add_argument("--checkpoint-format", choices=["msgpack", "orbax"], default="msgpack",
+                   help="checkpoint after every evaluation as one msgpack file or as an orbax checkpoint directory")
+    p.add_argument("--tensorboard", action="store_true", help="also log each evaluation to OUTPUT_DIR/tensorboard")
+    p.add_argument("--wandb", action="store_true", help="also log each evaluation to Weights & Biases (if installed)")
     p.add_argument("--devices", type=int, default=None,
                    help="devices to shard the seeds over (default: all local devices that divide --num-seeds)")
     p.add_argument("--distributed", action="store_true",
@@ -94,7 +98,7 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
 
 
 def resolve_dataset(args) -> tuple[nj.Dataset, str]:
-    if os.path.sep in args.env or args.env.endswith(".npz"):
+    if os.path.sep in args.env or args.env.endswith((".npz", ".hdf5", ".h5")) or os.path.isdir(args.env):
         ds = nj.data.load(args.env)
         env_name = args.eval_env or ds.metadata.get("env")
         if env_name is None:
@@ -260,7 +264,8 @@ def drive(algorithm: str, args, argv, setup) -> int:
     exp = setup(algorithm, args)
     program, ds, env_name = exp.program, exp.dataset, exp.env_name
     out = args.output_dir or os.path.join("runs", f"{algorithm}-{env_name}")
-    ckpt_path = os.path.join(out, "checkpoint.msgpack")
+    orbax_ckpt = args.checkpoint_format == "orbax"
+    ckpt_path = os.path.join(out, "checkpoint.orbax" if orbax_ckpt else "checkpoint.msgpack")
     if not args.resume:
         prepare_output_dir(out, args.overwrite)
 
@@ -293,7 +298,7 @@ def drive(algorithm: str, args, argv, setup) -> int:
 
     t0 = time.perf_counter()
     if args.resume:
-        carry, extra = checkpoint.load(ckpt_path, carry_shape)
+        carry, extra = (checkpoint.load_orbax if orbax_ckpt else checkpoint.load)(ckpt_path, carry_shape)
         carry = sh.shard_seeds(carry, mesh)
         history = [exp.metrics_cls(**{k: np.asarray(v) for k, v in h.items()}) for h in extra["history"]]
         done, prior_wall = int(extra["chunks_done"]), float(extra["wall_time_s"])
@@ -306,10 +311,17 @@ def drive(algorithm: str, args, argv, setup) -> int:
         host_carry = sh.to_host(carry)
         if not is_main:
             return
-        checkpoint.save(ckpt_path, host_carry, {
-            "chunks_done": n_done, "wall_time_s": prior_wall + time.perf_counter() - t0,
-            "history": [{k: np.asarray(v) for k, v in h._asdict().items()} for h in history]})
+        extra = {"chunks_done": n_done, "wall_time_s": prior_wall + time.perf_counter() - t0,
+                 "history": [{k: np.asarray(v) for k, v in h._asdict().items()} for h in history]}
+        if orbax_ckpt:
+            checkpoint.save_orbax(ckpt_path, host_carry, extra, step=n_done)
+        else:
+            checkpoint.save(ckpt_path, host_carry, extra)
 
+    from nail_jax.loggers import Loggers
+
+    loggers = Loggers(out, args.tensorboard and is_main, args.wandb and is_main, exp.train_config,
+                      f"{algorithm}-{env_name}")
     stop = _StopFlag().install()
     try:
         with tqdm(total=program.num_chunks, initial=done, desc=algorithm, unit="eval", dynamic_ncols=True) as bar:
@@ -318,6 +330,10 @@ def drive(algorithm: str, args, argv, setup) -> int:
                 m = sh.to_host(m)  # the only host transfer: one small record per evaluation
                 history.append(m)
                 save_checkpoint(i + 1)
+                step = int(np.max(getattr(m, exp.x_field)))
+                expert, random_ = ds.metadata.get("expert_return_mean"), ds.metadata.get("random_return")
+                loggers.log(m, step, {"normalized_score/mean": float(np.nanmean(
+                    normalized_score(m.stochastic_return, expert, random_)))})
                 bar.set_postfix(ret=f"{np.nanmean(m.stochastic_return):.1f}")
                 bar.update()
                 if stop.signum is not None:
@@ -327,6 +343,7 @@ def drive(algorithm: str, args, argv, setup) -> int:
                     return 130
     finally:
         stop.restore()
+        loggers.close()
     jax.block_until_ready(carry)
     wall_s = prior_wall + time.perf_counter() - t0
 

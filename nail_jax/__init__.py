@@ -1,6 +1,7 @@
 """nail_jax: non-adversarial imitation learning (Arenz & Neumann) and its relatives in JAX."""
 from nail_jax import data, distributions, envs, losses, networks, plotting, precision, stats, tabular
 from nail_jax.data import Dataset, Normalizer, Transitions, load_demos
+from nail_jax.io import load_policy
 from nail_jax.errors import ConfigError, DatasetError, NailError
 from nail_jax.offline import (Algorithm, BCConfig, Batch, OfflineState, ONAILConfig, ValueDiceConfig,
                               make_algorithm, make_update_fn)

@@ -187,7 +187,15 @@ def _open_npz(path: str) -> dict:
 
 
 def load(path: str, validate_data: bool = True) -> Dataset:
-    """Load a dataset file in any supported format (detected from its keys) and validate it."""
+    """Load a dataset in any supported format and validate it: a .npz (nail_jax, O-NAIL or ValueDice,
+    detected from its keys), a D4RL-style .hdf5 / .h5 file, or a local Minari dataset folder
+    (see `nail_jax.data_formats` for their field mappings)."""
+    if os.path.isdir(path) or str(path).endswith((".hdf5", ".h5")):
+        from nail_jax import data_formats
+
+        ds = data_formats.load_minari(path, False) if os.path.isdir(path) else data_formats.load_d4rl(path, False)
+        ds.metadata.setdefault("path", os.path.abspath(path))
+        return validate(ds, name=os.path.basename(os.path.normpath(path))) if validate_data else ds
     z = _open_npz(path)
     if "obs" in z and "action" in z:
         ds = _from_nail_npz(z)

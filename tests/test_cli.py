@@ -102,35 +102,27 @@ def test_cli_help_describes_every_flag():
         assert flag in out
 
 
-def test_offline_benchmark_tiny_mode_writes_its_table(tmp_path, capsys):
+def test_offline_benchmark_and_roofline_tiny_modes_write_their_tables(tmp_path, capsys):
     from benchmarks.offline_throughput import main
+    from benchmarks.roofline import analytic_flops, main as roofline, xla_flops
 
     out = tmp_path / "bench.json"
     main(["--tiny", "--algorithms", "onail", "bc", "--seeds", "1", "2", "--out", str(out)])
     saved = json.loads(out.read_text())
     modes = {(r["algorithm"], r["seeds"], r["mode"]) for r in saved["rows"]}
     assert ("onail", 2, "fused") in modes and ("onail", 2, "loop") in modes and ("bc", 2, "sequential") in modes
+    assert ("onail", 2, "fused precision=float32") in modes and ("onail", 2, "fused unroll=2") in modes
     assert all(r["rate"] > 0 for r in saved["rows"]) and saved["device"] == "CPU"
     assert "seed-updates/s" in capsys.readouterr().out
 
-
-def test_roofline_reads_the_benchmark_json(tmp_path, capsys):
-    from benchmarks.offline_throughput import main as bench
-    from benchmarks.roofline import analytic_flops, main as roofline, xla_flops
-
-    tp = tmp_path / "bench.json"
-    bench(["--tiny", "--algorithms", "onail", "--seeds", "2", "--out", str(tp)])
-    modes = {r["mode"] for r in json.loads(tp.read_text())["rows"]}
-    assert {"fused", "fused precision=float32", "fused unroll=2"} <= modes  # the "make it fast" variants
-    out = tmp_path / "roofline.json"
-    r = roofline(["--tiny", "--throughput", str(tp), "--out", str(out)])
+    r = roofline(["--tiny", "--throughput", str(out), "--out", str(tmp_path / "roofline.json")])
     assert all(row["tflops"] > 0 for row in r["matmul"]) and r["achieved"]
     # At the paper's sizes the layer-size FLOPs agree with XLA's own count of the compiled steps (the model
-    # ignores elementwise work, a few percent there; it dominates only in the tiny networks above).
+    # ignores elementwise work, a few percent there; it dominates only in tiny networks).
     f, fx = analytic_flops(27, 8, [256, 256], 256), xla_flops(27, 8, [256, 256], 256)
     for k in ("critic_step", "actor_step"):
-        assert abs(f[k] - fx[k]) / fx[k] < 0.05  # hand count: Q and pi forwards on 2x256 MLPs, ant dims
-    assert f["policy_forward_per_sample"] == 2 * (27 * 256 + 256 * 256 + 256 * 16)
+        assert abs(f[k] - fx[k]) / fx[k] < 0.05
+    assert f["policy_forward_per_sample"] == 2 * (27 * 256 + 256 * 256 + 256 * 16)  # hand count, ant dims
     assert f["critic_forward_per_sample"] == 2 * (35 * 256 + 256 * 256 + 256)
 
 
@@ -140,6 +132,6 @@ def test_online_benchmark_tiny_mode_writes_its_table(tmp_path, capsys):
     out = tmp_path / "online.json"
     main(["--tiny", "--algorithms", "nail", "--seeds", "2", "--out", str(out)])
     rows = json.loads(out.read_text())["rows"]
-    assert {r["mode"] for r in rows} == {"full", "rollout"}
+    assert {r["mode"] for r in rows} == {"full"}
     assert all(r["env_steps_per_s"] > 0 and r["updates_per_s"] > 0 and r["compile_s"] > 0 for r in rows)
     assert "env steps/s" in capsys.readouterr().out

@@ -1,0 +1,120 @@
+"""Learning curves and a final-score table across runs and algorithms.
+
+    python -m experiments.plot runs/onail-hopper runs/valuedice-hopper runs/bc-hopper --out report
+
+Each RUN_DIR is a folder written by any CLI (offline or online: metrics.csv, summary.json). Runs of the
+same algorithm on the same environment are pooled. Writes REPORT/curves.png (one panel per environment:
+mean normalised score +- 95% CI over seeds against steps, one line per algorithm) and REPORT/scores.md /
+scores.json: per algorithm and environment the final normalised score (mean +- 95% t-interval), and per
+algorithm the interquartile mean over all seeds and environments with a stratified-bootstrap 95% CI, in
+the manner of rliable.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+from collections import defaultdict
+
+import numpy as np
+
+from nail_jax import io as nio
+from nail_jax.stats import bootstrap_ci, mean_ci95
+
+
+def read_run(path: str) -> dict:
+    """{'algorithm', 'env', 'x_name', 'x' [E], 'scores' [seeds, E]} of one run folder."""
+    csv_path = os.path.join(path, "metrics.csv")
+    if not os.path.exists(csv_path):
+        raise SystemExit(f"error: {path!r} holds no metrics.csv. Fix: pass folders written by experiments.* CLIs.")
+    with open(csv_path) as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise SystemExit(f"error: {csv_path!r} is empty (an unfinished run?). Fix: finish or --resume the run.")
+    x_name = "env_steps" if "env_steps" in rows[0] else "gradient_steps"
+    seeds = sorted({int(r["seed"]) for r in rows})
+    evals = sorted({int(r["eval_index"]) for r in rows})
+    scores = np.full((len(seeds), len(evals)), np.nan)
+    x = np.zeros((len(seeds), len(evals)))
+    for r in rows:
+        s, e = seeds.index(int(r["seed"])), evals.index(int(r["eval_index"]))
+        scores[s, e] = float(r["normalized_score"])
+        x[s, e] = float(r[x_name])
+    return {"algorithm": rows[0]["algorithm"], "env": rows[0]["env"], "x_name": x_name, "x": x.mean(0),
+            "scores": scores, "path": path}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.plot", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", metavar="RUN_DIR")
+    p.add_argument("--out", default="report", help="folder for curves.png, scores.md and scores.json")
+    args = p.parse_args(argv)
+    runs = [read_run(r) for r in args.runs]
+    groups = defaultdict(list)
+    for r in runs:
+        groups[(r["env"], r["algorithm"])].append(r)
+    envs = sorted({k[0] for k in groups})
+    algs = sorted({k[1] for k in groups})
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 3.8), dpi=110, squeeze=False)
+    table, final_by_alg = [], defaultdict(dict)
+    for ax, env in zip(axes[0], envs):
+        for i, alg in enumerate(algs):
+            rs = groups.get((env, alg))
+            if not rs:
+                continue
+            n_e = min(r["scores"].shape[1] for r in rs)  # pooled runs are cut to their common length
+            sc = np.concatenate([r["scores"][:, :n_e] for r in rs])
+            x = rs[0]["x"][:n_e]
+            st = np.array([mean_ci95(sc[:, e]) for e in range(n_e)])
+            ax.plot(x, st[:, 0], color=f"C{i}", lw=2, label=f"{alg} ({sc.shape[0]} seeds)")
+            ax.fill_between(x, st[:, 0] - st[:, 1], st[:, 0] + st[:, 1], color=f"C{i}", alpha=0.2)
+            m, h = mean_ci95(sc[:, -1])
+            table.append({"env": env, "algorithm": alg, "seeds": int(sc.shape[0]), "final_score": m, "ci95": h})
+            final_by_alg[alg][env] = sc[:, -1]
+        ax.axhline(1.0, color="k", ls="--", lw=1)
+        ax.set_title(env)
+        ax.set_xlabel(rs[0]["x_name"].replace("_", " ") if rs else "steps")
+        ax.set_ylabel("normalised score")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    os.makedirs(args.out, exist_ok=True)
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    nio.atomic_write_bytes(os.path.join(args.out, "curves.png"), buf.getvalue())
+
+    aggregate = []
+    for alg in algs:
+        per_env = final_by_alg[alg]
+        n = min(len(v) for v in per_env.values())
+        mat = np.stack([v[:n] for v in per_env.values()], axis=1)  # [seeds, envs]
+        value, lo, hi = bootstrap_ci(mat)
+        aggregate.append({"algorithm": alg, "envs": sorted(per_env), "seeds": n, "iqm": value, "ci_low": lo,
+                          "ci_high": hi})
+    lines = ["| env | algorithm | seeds | final normalised score (mean ± 95% CI) |", "|---|---|---|---|"]
+    lines += [f"| {t['env']} | {t['algorithm']} | {t['seeds']} | {t['final_score']:.3f} ± {t['ci95']:.3f} |"
+              for t in table]
+    lines += ["", "| algorithm | environments | IQM of final normalised score | 95% bootstrap CI |", "|---|---|---|---|"]
+    lines += [f"| {a['algorithm']} | {', '.join(a['envs'])} | {a['iqm']:.3f} | [{a['ci_low']:.3f}, {a['ci_high']:.3f}] |"
+              for a in aggregate]
+    nio.atomic_write_text(os.path.join(args.out, "scores.md"), "\n".join(lines) + "\n")
+    nio.atomic_write_json(os.path.join(args.out, "scores.json"), {"per_env": table, "aggregate": aggregate,
+                                                                  "runs": [r["path"] for r in runs]})
+    print("\n".join(lines))
+    print(f"wrote {args.out}/{{curves.png, scores.md, scores.json}}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
