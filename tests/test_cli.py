@@ -107,10 +107,10 @@ def test_offline_benchmark_and_roofline_tiny_modes_write_their_tables(tmp_path, 
     from benchmarks.roofline import analytic_flops, main as roofline, xla_flops
 
     out = tmp_path / "bench.json"
-    main(["--tiny", "--algorithms", "onail", "bc", "--seeds", "1", "2", "--out", str(out)])
+    main(["--tiny", "--algorithms", "onail", "--seeds", "1", "2", "--out", str(out)])
     saved = json.loads(out.read_text())
     modes = {(r["algorithm"], r["seeds"], r["mode"]) for r in saved["rows"]}
-    assert ("onail", 2, "fused") in modes and ("onail", 2, "loop") in modes and ("bc", 2, "sequential") in modes
+    assert ("onail", 2, "fused") in modes and ("onail", 2, "loop") in modes and ("onail", 2, "sequential") in modes
     assert ("onail", 2, "fused precision=float32") in modes and ("onail", 2, "fused unroll=2") in modes
     assert all(r["rate"] > 0 for r in saved["rows"]) and saved["device"] == "CPU"
     assert "seed-updates/s" in capsys.readouterr().out
@@ -135,3 +135,20 @@ def test_online_benchmark_tiny_mode_writes_its_table(tmp_path, capsys):
     assert {r["mode"] for r in rows} == {"full"}
     assert all(r["env_steps_per_s"] > 0 and r["updates_per_s"] > 0 and r["compile_s"] > 0 for r in rows)
     assert "env steps/s" in capsys.readouterr().out
+
+
+def test_paper_grid_runs_resumes_per_configuration_and_reports(tmp_path, capsys):
+    from experiments.paper_offline import main
+
+    out, rep = tmp_path / "grid", tmp_path / "report"
+    argv = ["--preset", "smoke", "--envs", "pointmass", "absent_env", "--methods", "bc", "--num-demos", "4",
+            "--num-seeds", "2", "--no-ablation", "--out", str(out)]
+    assert main(argv) == 0
+    assert (out / "bc-pointmass-4demos" / "summary.json").exists()
+    assert "skip bc-absent_env-4demos" in capsys.readouterr().err  # no bundled demos: skipped, named
+    mtime = (out / "bc-pointmass-4demos" / "summary.json").stat().st_mtime
+    assert main(argv + ["--report", str(rep)]) == 0  # finished configurations are not rerun
+    assert (out / "bc-pointmass-4demos" / "summary.json").stat().st_mtime == mtime
+    rows = json.loads((rep / "results.json").read_text())
+    assert rows[0]["algorithm"] == "bc" and rows[0]["num_demos"] == 4 and (rep / "pointmass.png").exists()
+    assert "| pointmass | 4 | bc | 2 |" in (rep / "results.md").read_text()

@@ -1,0 +1,220 @@
+"""The paper's offline experiment: BC vs ValueDice vs O-NAIL on ant, hopper, walker2d and halfcheetah from
+1, 4, 16 and 50 demonstrations, 10 seeds each (vmapped in one call per configuration), plus the "many
+updates" ablation of O-NAIL (N_pi / N_Q = 1 / 5 against the paper's 10000 / 1000).
+
+    python -m experiments.paper_offline --out runs/paper                     # the whole grid (GPU)
+    python -m experiments.paper_offline --out runs/paper --time-budget-s 1500  # as much as fits in 25 min
+    python -m experiments.paper_offline --out runs/paper --report docs/results # figures + tables only
+    python -m experiments.paper_offline --preset smoke --envs pointmass --out /tmp/paper   # seconds, CPU
+
+Every configuration is one run of the shared CLI driver in OUT/<method>-<env>-<demos>demos[-ablation]/
+(config.json, metrics.csv, summary.json, checkpoints). The grid resumes per configuration: a finished one
+(summary.json) is skipped, a started one (config.json) continues from its last checkpoint with --resume,
+so the grid completes across separate GPU sessions; --time-budget-s stops starting new configurations
+once the budget is spent. Environments without bundled demonstrations are skipped with a warning.
+
+Hyperparameters are the paper's (see `experiments.common.PAPER` and the algorithm configs); evaluation is
+the mean of 10 stochastic rollouts, as in the paper.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+import nail_jax as nj
+from nail_jax import io as nio
+from nail_jax.stats import mean_ci95
+
+METHODS = ("bc", "valuedice", "onail")
+ENVS = ("ant", "hopper", "walker2d", "halfcheetah")
+DEMOS = (1, 4, 16, 50)
+
+# Per preset and method: the CLI flags beyond env / demos / seeds.
+PRESETS = {
+    "paper": {
+        "bc": [],
+        "valuedice": [],
+        "onail": [],
+        "onail-few-updates": ["--critic-steps=5", "--actor-steps=1", "--iterations=200000", "--eval-every=2000"],
+    },
+    "smoke": {  # seconds on a CPU: the same pipeline, tiny numbers
+        "bc": ["--iterations=4", "--eval-every=2", "--actor-steps=50", "--hidden", "32", "32", "--batch-size=64"],
+        "valuedice": ["--iterations=60", "--eval-every=30", "--bc-max-steps=100", "--hidden", "32", "32",
+                      "--batch-size=64"],
+        "onail": ["--iterations=4", "--eval-every=2", "--critic-steps=20", "--actor-steps=100", "--bc-max-steps=100",
+                  "--hidden", "32", "32", "--batch-size=64"],
+        "onail-few-updates": ["--iterations=20", "--eval-every=10", "--critic-steps=5", "--actor-steps=1",
+                              "--bc-max-steps=100", "--hidden", "32", "32", "--batch-size=64"],
+    },
+}
+
+
+def configurations(methods, envs, demos, ablation: bool):
+    """(name, cli_module, env, num_demos, variant) of every configuration, in running order."""
+    for env in envs:
+        for k in demos:
+            for m in methods:
+                yield f"{m}-{env}-{k}demos", m, env, k, m
+            if ablation and "onail" in methods:
+                yield f"onail-{env}-{k}demos-few-updates", "onail", env, k, "onail-few-updates"
+
+
+def run_grid(args) -> list[dict]:
+    from experiments.common import run
+
+    done = []
+    t_start = time.perf_counter()
+    for name, module, env, k, variant in configurations(args.methods, args.envs, args.num_demos, args.ablation):
+        if env != "pointmass" and not os.path.exists(nj.data.bundled_path(env)):
+            print(f"skip {name}: no bundled demonstrations for {env!r} (train them with "
+                  f"python -m experiments.make_experts --env={env} --trainer=sac)", file=sys.stderr)
+            continue
+        out = os.path.join(args.out, name)
+        if os.path.exists(os.path.join(out, "summary.json")):
+            done.append(name)
+            continue
+        if args.time_budget_s is not None and time.perf_counter() - t_start > args.time_budget_s:
+            print(f"time budget of {args.time_budget_s:.0f} s spent; stopping before {name} "
+                  f"(run the same command again to continue)")
+            break
+        if os.path.exists(os.path.join(out, "config.json")):
+            argv = ["--resume", out]
+        else:
+            argv = [f"--env={env}", f"--num-demos={k}", f"--num-seeds={args.num_seeds}", f"--seed={args.seed}",
+                    f"--output-dir={out}"] + PRESETS[args.preset][variant] + args.extra
+        print(f"== {name}: python -m experiments.{module} {' '.join(argv)}", flush=True)
+        rc = run(module, "", argv)
+        if rc != 0:
+            print(f"{name} stopped with exit status {rc}; rerun to resume it", file=sys.stderr)
+            return done
+        done.append(name)
+    return done
+
+
+def read_results(root: str) -> list[dict]:
+    rows = []
+    for name in sorted(os.listdir(root)) if os.path.isdir(root) else []:
+        s_path = os.path.join(root, name, "summary.json")
+        if not os.path.exists(s_path):
+            continue
+        with open(s_path) as f:
+            s = json.load(f)
+        with open(os.path.join(root, name, "config.json")) as f:
+            c = json.load(f)
+        with open(os.path.join(root, name, "metrics.csv")) as f:
+            m = list(csv.DictReader(f))
+        rows.append({"name": name, "algorithm": s["algorithm"], "variant": "few-updates" if "few-updates" in name
+                     else "paper", "env": s["env"], "num_demos": s["num_demos"], "num_seeds": s["num_seeds"],
+                     "normalized_score": s["normalized_score"], "normalized_score_ci95": s["normalized_score_ci95"],
+                     "final_return_mean": s["final_return_mean"], "final_return_ci95": s["final_return_ci95"],
+                     "wall_time_s": s["wall_time_s"], "compile_time_s": s["compile_time_s"], "device": s["device"],
+                     "command": c["command"], "metrics": m})
+    return rows
+
+
+def _curves(metrics_rows):
+    """(steps [E], returns [seeds, E]) of one run's metrics.csv rows."""
+    seeds = sorted({int(r["seed"]) for r in metrics_rows})
+    evals = sorted({int(r["eval_index"]) for r in metrics_rows})
+    R = np.full((len(seeds), len(evals)), np.nan)
+    X = np.zeros(len(evals))
+    for r in metrics_rows:
+        e = evals.index(int(r["eval_index"]))
+        R[seeds.index(int(r["seed"])), e] = float(r["return_stochastic"])
+        X[e] = float(r["gradient_steps"])
+    return X, R
+
+
+def report(root: str, out: str) -> None:
+    """docs/results-style outputs: one Figure-1-like PNG per environment, results.json / results.csv, and
+    a markdown table of final normalised scores with wall times."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_results(root)
+    if not rows:
+        raise SystemExit(f"error: no finished configurations under {root!r}. Fix: run the grid first.")
+    os.makedirs(out, exist_ok=True)
+    envs = sorted({r["env"] for r in rows})
+    for env in envs:
+        ks = sorted({r["num_demos"] for r in rows if r["env"] == env})
+        fig, axes = plt.subplots(1, len(ks), figsize=(4.5 * len(ks), 3.5), dpi=100, squeeze=False)
+        for ax, k in zip(axes[0], ks):
+            sel = [r for r in rows if r["env"] == env and r["num_demos"] == k]
+            for r in sel:
+                if r["algorithm"] == "bc":
+                    _, R = _curves(r["metrics"])
+                    m, h = mean_ci95(R[:, -1])
+                    ax.axhspan(m - h, m + h, color="C2", alpha=0.3, label="BC 95% CI")
+                    continue
+                color = {"onail": "C0", "valuedice": "C1"}[r["algorithm"]]
+                ls = ":" if r["variant"] == "few-updates" else "-"
+                X, R = _curves(r["metrics"])
+                for i, y in enumerate(R):
+                    label = (f"{r['algorithm']}" + (" (1/5 updates)" if ls == ":" else "")) if i == 0 else None
+                    ax.plot(X, y, color=color, lw=0.7, ls=ls, alpha=0.7, label=label)
+            ax.set_title(f"{env}, {k} demos")
+            ax.set_xlabel("gradient steps")
+            ax.set_ylabel("return (stochastic)")
+            ax.legend(fontsize=7)
+        fig.tight_layout()
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png")
+        plt.close(fig)
+        nio.atomic_write_bytes(os.path.join(out, f"{env}.png"), buf.getvalue())
+    table = [{k: v for k, v in r.items() if k != "metrics"} for r in rows]
+    nio.atomic_write_json(os.path.join(out, "results.json"), table)
+    lines = ["| env | demos | method | seeds | final normalised score (mean ± 95% CI) | wall / compile | device |",
+             "|---|---|---|---|---|---|---|"]
+    for r in sorted(table, key=lambda r: (r["env"], r["num_demos"], r["algorithm"], r["variant"])):
+        meth = r["algorithm"] + (" (N_π/N_Q = 1/5)" if r["variant"] == "few-updates" else "")
+        lines.append(f"| {r['env']} | {r['num_demos']} | {meth} | {r['num_seeds']} | {r['normalized_score']:.3f} ± "
+                     f"{r['normalized_score_ci95']:.3f} | {r['wall_time_s']:.0f} s / {r['compile_time_s']:.0f} s | "
+                     f"{r['device']} |")
+    nio.atomic_write_text(os.path.join(out, "results.md"), "\n".join(lines) + "\n")
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=[k for k in table[0] if k != "command"], extrasaction="ignore")
+    w.writeheader()
+    w.writerows(table)
+    nio.atomic_write_text(os.path.join(out, "results.csv"), buf.getvalue())
+    print("\n".join(lines))
+    print(f"wrote {out}/{{{', '.join(e + '.png' for e in envs)}, results.md, results.json, results.csv}}")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.paper_offline", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="runs/paper", help="grid folder, one sub-folder per configuration")
+    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    p.add_argument("--envs", nargs="+", default=list(ENVS))
+    p.add_argument("--num-demos", type=int, nargs="+", default=list(DEMOS))
+    p.add_argument("--num-seeds", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-ablation", dest="ablation", action="store_false",
+                   help="skip the O-NAIL N_pi/N_Q = 1/5 ablation")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="paper")
+    p.add_argument("--time-budget-s", type=float, default=None, help="start no configuration after this long")
+    p.add_argument("--report", metavar="DIR", default=None, help="write figures and tables to DIR after the grid")
+    p.add_argument("--report-only", action="store_true", help="only write the --report from finished runs")
+    p.add_argument("extra", nargs=argparse.REMAINDER, help="after --, flags passed to every CLI run")
+    args = p.parse_args(argv)
+    args.extra = [a for a in args.extra if a != "--"]
+    if not args.report_only:
+        done = run_grid(args)
+        print(f"{len(done)} configurations finished under {args.out}")
+    if args.report or args.report_only:
+        report(args.out, args.report or os.path.join(args.out, "report"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
