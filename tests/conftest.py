@@ -9,3 +9,16 @@ import ctypes.util  # noqa: E402
 
 if ctypes.util.find_library("EGL"):
     os.environ.setdefault("MUJOCO_GL", "egl")
+
+# Several tests compile the very same program in different processes (a run, its killed twin, its
+# resumption; xdist workers). A compilation cache shared by them, empty at the start of a fresh checkout,
+# compiles each such program once.
+_cache = os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir, ".pytest_cache", "jax-compilation-cache")
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.normpath(_cache))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
