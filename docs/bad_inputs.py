@@ -49,7 +49,11 @@ open(os.path.join(d, "empty.npz"), "wb").write(b"")
 nj.data.save(synthetic_dataset(obs_dim=5), os.path.join(d, "dim5.npz"))
 os.makedirs(os.path.join(d, "run"))
 open(os.path.join(d, "run", "config.json"), "w").write("{}")
-TESTS = {'obs dim differs from the environment': 'test_data::test_validation_errors_name_the_problem', 'obs dim differs (CLI)': 'test_cli::test_cli_errors_name_the_problem[obs_dim]', 'NaN in a dataset': 'test_data::test_validation_errors_name_the_problem, test_cli::…[nan]', 'actions outside [-1, 1]': 'test_data::test_validation_errors_name_the_problem, test_cli::…[action_bounds]', 'empty dataset': 'test_data::test_validation_errors_name_the_problem', 'truncated file': 'test_data::test_file_errors', 'empty file': 'test_data::test_file_errors', 'wrong array rank': 'test_data::test_validation_errors_name_the_problem', 'unknown environment': 'test_cli::…[unknown_env]', 'unknown algorithm': 'test_offline::test_config_errors', 'unknown hyperparameter': 'test_offline::test_config_errors', 'negative learning rate': 'test_offline::test_config_errors', 'gamma outside [0, 1)': 'test_offline::test_config_errors', 'batch larger than the dataset': 'test_offline::test_make_train_rejects_bad_inputs', '--num-demos larger than the dataset': 'test_data::test_select_trajectories_by_seed, test_cli::…[too_many_demos]', 'no bundled demos for an env': 'test_data::test_file_errors', 'output dir holds another run': 'test_cli::test_cli_tiny_run_writes_all_outputs', '--resume of a folder with no run': 'test_resume::test_checkpoint_errors'}
+open(os.path.join(d, "bad.hdf5"), "wb").write(b"not hdf5")
+os.environ["MINARI_DATASETS_PATH"] = d
+import nail_jax.data_formats  # noqa: E402,F401
+import nail_jax.online  # noqa: E402,F401
+TESTS = {'obs dim differs from the environment': 'test_data::test_validation_errors_name_the_problem', 'obs dim differs (CLI)': 'test_cli::test_cli_errors_name_the_problem[obs_dim]', 'NaN in a dataset': 'test_data::test_validation_errors_name_the_problem, test_cli::…[nan]', 'actions outside [-1, 1]': 'test_data::test_validation_errors_name_the_problem, test_cli::…[action_bounds]', 'empty dataset': 'test_data::test_validation_errors_name_the_problem', 'truncated file': 'test_data::test_file_errors', 'empty file': 'test_data::test_file_errors', 'wrong array rank': 'test_data::test_validation_errors_name_the_problem', 'unknown environment': 'test_cli::…[unknown_env]', 'unknown algorithm': 'test_offline::test_config_errors', 'unknown hyperparameter': 'test_offline::test_config_errors', 'negative learning rate': 'test_offline::test_config_errors', 'gamma outside [0, 1)': 'test_offline::test_config_errors', 'batch larger than the dataset': 'test_offline::test_make_train_rejects_bad_inputs', '--num-demos larger than the dataset': 'test_data::test_select_trajectories_by_seed, test_cli::…[too_many_demos]', 'no bundled demos for an env': 'test_data::test_file_errors', 'output dir holds another run': 'test_cli::test_cli_tiny_run_writes_all_outputs', '--resume of a folder with no run': 'test_resume::test_checkpoint_errors', 'D4RL file that is not hdf5': 'test_ecosystem::test_d4rl_hdf5_mapping', 'Minari dataset that is not there': 'test_ecosystem::test_minari_export_and_load_round_trip', 'AIRL from demonstrations without actions': 'test_online::test_airl_needs_expert_actions', 'estimator the algorithm lacks': 'test_online::test_airl_needs_expert_actions'}
 cases = [
     ("obs dim differs from the environment", lambda: nj.data.validate(ds, obs_dim=27)),
     ("obs dim differs (CLI)", lambda: cli([f"--env={d}/dim5.npz", f"--output-dir={d}/o1"])),
@@ -69,6 +73,14 @@ cases = [
     ("no bundled demos for an env", lambda: nj.load_demos("ant")),
     ("output dir holds another run", lambda: cli(["--env=pointmass", f"--output-dir={d}/run"])),
     ("--resume of a folder with no run", lambda: cli(["--resume", f"{d}/nowhere"])),
+    ("D4RL file that is not hdf5", lambda: nj.data.load(f"{d}/bad.hdf5")),
+    ("Minari dataset that is not there", lambda: nj.data_formats.load_minari("nail_jax/absent-v0")),
+    ("AIRL from demonstrations without actions", lambda: nj.online.make_train(
+        nj.online.OnlineConfig(algorithm="airl", observation="state"), nj.envs.make_env("pointmass"),
+        nj.Dataset(nj.load_demos("pointmass").transitions._replace(action=None), {}))),
+    ("estimator the algorithm lacks", lambda: nj.online.make_train(
+        nj.online.OnlineConfig(algorithm="airl", estimator="kliep"), nj.envs.make_env("pointmass"),
+        nj.load_demos("pointmass"))),
 ]
 print("| bad input | message | test |")
 print("|---|---|---|")
