@@ -15,7 +15,6 @@ This is a measurement, never a test: it asserts nothing about speed.
 from __future__ import annotations
 
 import argparse
-import os
 import platform
 import time
 
@@ -24,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import nail_jax as nj
+from nail_jax.io import atomic_write_json
 from nail_jax.offline.train import DeviceData, run_iteration, sample_batch
 from nail_jax.precision import MATMUL_PRECISIONS, with_matmul_precision
 
@@ -133,8 +133,6 @@ def main(argv=None):
                "host": platform.node(), "args": vars(args), "rows": []}
 
     def save():
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        from nail_jax.io import atomic_write_json
         atomic_write_json(args.out, results)
 
     print(f"device: {results['device']}, jax {jax.__version__}")

@@ -11,7 +11,6 @@ which bounds the environment throughput (not in --tiny mode). A measurement, nev
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
 import jax
@@ -104,7 +103,6 @@ def main(argv=None):
                     results["rows"].append(row)
                     print(f"{name:<6} {num_envs:>5} {seeds:>5} {row['mode']:<9} {row['env_steps_per_s']:>12,.0f} "
                           f"{row['updates_per_s']:>10,.0f} {compile_s:>9.1f}", flush=True)
-                    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
                     atomic_write_json(args.out, results)
     print(f"wrote {args.out}")
     return results

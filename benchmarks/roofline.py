@@ -153,7 +153,6 @@ def main(argv=None):
             result["achieved"].append({"seeds": row["seeds"], "mode": row["mode"], "rate": row["rate"],
                                        "tflops": tf, "fraction_of_peak": frac, "peak_precision": prec})
             print(f"{row['seeds']:>6} {row['mode']:<24} {row['rate']:>11,.0f} {tf:>8.1f} {frac:>21.1%}")
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     atomic_write_json(args.out, result)
     print(f"wrote {args.out}")
     return result

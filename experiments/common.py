@@ -320,6 +320,7 @@ def drive(algorithm: str, args, argv, setup) -> int:
 
     from nail_jax.loggers import Loggers
 
+    references = ds.metadata.get("expert_return_mean"), ds.metadata.get("random_return")
     loggers = Loggers(out, args.tensorboard and is_main, args.wandb and is_main, exp.train_config,
                       f"{algorithm}-{env_name}")
     stop = _StopFlag().install()
@@ -331,9 +332,8 @@ def drive(algorithm: str, args, argv, setup) -> int:
                 history.append(m)
                 save_checkpoint(i + 1)
                 step = int(np.max(getattr(m, exp.x_field)))
-                expert, random_ = ds.metadata.get("expert_return_mean"), ds.metadata.get("random_return")
                 loggers.log(m, step, {"normalized_score/mean": float(np.nanmean(
-                    normalized_score(m.stochastic_return, expert, random_)))})
+                    normalized_score(m.stochastic_return, *references)))})
                 bar.set_postfix(ret=f"{np.nanmean(m.stochastic_return):.1f}")
                 bar.update()
                 if stop.signum is not None:

@@ -26,9 +26,9 @@ import os
 import sys
 import time
 
-import numpy as np
 
 import nail_jax as nj
+from experiments.plot import read_metrics
 from nail_jax import io as nio
 from nail_jax.stats import mean_ci95
 
@@ -108,57 +108,42 @@ def read_results(root: str) -> list[dict]:
             s = json.load(f)
         with open(os.path.join(root, name, "config.json")) as f:
             c = json.load(f)
-        with open(os.path.join(root, name, "metrics.csv")) as f:
-            m = list(csv.DictReader(f))
         rows.append({"name": name, "algorithm": s["algorithm"], "variant": "few-updates" if "few-updates" in name
                      else "paper", "env": s["env"], "num_demos": s["num_demos"], "num_seeds": s["num_seeds"],
                      "normalized_score": s["normalized_score"], "normalized_score_ci95": s["normalized_score_ci95"],
                      "final_return_mean": s["final_return_mean"], "final_return_ci95": s["final_return_ci95"],
                      "wall_time_s": s["wall_time_s"], "compile_time_s": s["compile_time_s"], "device": s["device"],
-                     "command": c["command"], "metrics": m})
+                     "command": c["command"], "path": os.path.join(root, name)})
     return rows
 
 
-def _curves(metrics_rows):
-    """(steps [E], returns [seeds, E]) of one run's metrics.csv rows."""
-    seeds = sorted({int(r["seed"]) for r in metrics_rows})
-    evals = sorted({int(r["eval_index"]) for r in metrics_rows})
-    R = np.full((len(seeds), len(evals)), np.nan)
-    X = np.zeros(len(evals))
-    for r in metrics_rows:
-        e = evals.index(int(r["eval_index"]))
-        R[seeds.index(int(r["seed"])), e] = float(r["return_stochastic"])
-        X[e] = float(r["gradient_steps"])
-    return X, R
+def _curves(run_dir: str):
+    """(gradient steps [E], stochastic returns [seeds, E]) of one finished configuration."""
+    m = read_metrics(run_dir, "return_stochastic")
+    return m["x"], m["values"]
 
 
 def report(root: str, out: str) -> None:
     """docs/results-style outputs: one Figure-1-like PNG per environment, results.json / results.csv, and
     a markdown table of final normalised scores with wall times."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     rows = read_results(root)
     if not rows:
         raise SystemExit(f"error: no finished configurations under {root!r}. Fix: run the grid first.")
-    os.makedirs(out, exist_ok=True)
     envs = sorted({r["env"] for r in rows})
     for env in envs:
         ks = sorted({r["num_demos"] for r in rows if r["env"] == env})
-        fig, axes = plt.subplots(1, len(ks), figsize=(4.5 * len(ks), 3.5), dpi=100, squeeze=False)
+        fig, axes = nj.plotting.pyplot().subplots(1, len(ks), figsize=(4.5 * len(ks), 3.5), dpi=100, squeeze=False)
         for ax, k in zip(axes[0], ks):
             sel = [r for r in rows if r["env"] == env and r["num_demos"] == k]
             for r in sel:
                 if r["algorithm"] == "bc":
-                    _, R = _curves(r["metrics"])
+                    _, R = _curves(r["path"])
                     m, h = mean_ci95(R[:, -1])
                     ax.axhspan(m - h, m + h, color="C2", alpha=0.3, label="BC 95% CI")
                     continue
                 color = {"onail": "C0", "valuedice": "C1"}[r["algorithm"]]
                 ls = ":" if r["variant"] == "few-updates" else "-"
-                X, R = _curves(r["metrics"])
+                X, R = _curves(r["path"])
                 for i, y in enumerate(R):
                     label = (f"{r['algorithm']}" + (" (1/5 updates)" if ls == ":" else "")) if i == 0 else None
                     ax.plot(X, y, color=color, lw=0.7, ls=ls, alpha=0.7, label=label)
@@ -167,11 +152,8 @@ def report(root: str, out: str) -> None:
             ax.set_ylabel("return (stochastic)")
             ax.legend(fontsize=7)
         fig.tight_layout()
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png")
-        plt.close(fig)
-        nio.atomic_write_bytes(os.path.join(out, f"{env}.png"), buf.getvalue())
-    table = [{k: v for k, v in r.items() if k != "metrics"} for r in rows]
+        nio.atomic_write_bytes(os.path.join(out, f"{env}.png"), nj.plotting.figure_png(fig))
+    table = [{k: v for k, v in r.items() if k != "path"} for r in rows]
     nio.atomic_write_json(os.path.join(out, "results.json"), table)
     lines = ["| env | demos | method | seeds | final normalised score (mean ± 95% CI) | wall / compile | device |",
              "|---|---|---|---|---|---|---|"]

@@ -13,19 +13,20 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import os
 import sys
 from collections import defaultdict
 
 import numpy as np
 
+import nail_jax as nj
 from nail_jax import io as nio
 from nail_jax.stats import bootstrap_ci, mean_ci95
 
 
-def read_run(path: str) -> dict:
-    """{'algorithm', 'env', 'x_name', 'x' [E], 'scores' [seeds, E]} of one run folder."""
+def read_metrics(path: str, column: str = "normalized_score") -> dict:
+    """{'algorithm', 'env', 'x_name', 'x' [E], 'values' [seeds, E], 'path'} of one run folder's metrics.csv:
+    `column` per seed and evaluation, against env steps (online runs) or gradient steps (offline runs)."""
     csv_path = os.path.join(path, "metrics.csv")
     if not os.path.exists(csv_path):
         raise SystemExit(f"error: {path!r} holds no metrics.csv. Fix: pass folders written by experiments.* CLIs.")
@@ -36,14 +37,14 @@ def read_run(path: str) -> dict:
     x_name = "env_steps" if "env_steps" in rows[0] else "gradient_steps"
     seeds = sorted({int(r["seed"]) for r in rows})
     evals = sorted({int(r["eval_index"]) for r in rows})
-    scores = np.full((len(seeds), len(evals)), np.nan)
+    values = np.full((len(seeds), len(evals)), np.nan)
     x = np.zeros((len(seeds), len(evals)))
     for r in rows:
         s, e = seeds.index(int(r["seed"])), evals.index(int(r["eval_index"]))
-        scores[s, e] = float(r["normalized_score"])
+        values[s, e] = float(r[column])
         x[s, e] = float(r[x_name])
     return {"algorithm": rows[0]["algorithm"], "env": rows[0]["env"], "x_name": x_name, "x": x.mean(0),
-            "scores": scores, "path": path}
+            "values": values, "path": path}
 
 
 def main(argv=None) -> int:
@@ -52,27 +53,22 @@ def main(argv=None) -> int:
     p.add_argument("runs", nargs="+", metavar="RUN_DIR")
     p.add_argument("--out", default="report", help="folder for curves.png, scores.md and scores.json")
     args = p.parse_args(argv)
-    runs = [read_run(r) for r in args.runs]
+    runs = [read_metrics(r) for r in args.runs]
     groups = defaultdict(list)
     for r in runs:
         groups[(r["env"], r["algorithm"])].append(r)
     envs = sorted({k[0] for k in groups})
     algs = sorted({k[1] for k in groups})
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 3.8), dpi=110, squeeze=False)
+    fig, axes = nj.plotting.pyplot().subplots(1, len(envs), figsize=(5 * len(envs), 3.8), dpi=110, squeeze=False)
     table, final_by_alg = [], defaultdict(dict)
     for ax, env in zip(axes[0], envs):
         for i, alg in enumerate(algs):
             rs = groups.get((env, alg))
             if not rs:
                 continue
-            n_e = min(r["scores"].shape[1] for r in rs)  # pooled runs are cut to their common length
-            sc = np.concatenate([r["scores"][:, :n_e] for r in rs])
+            n_e = min(r["values"].shape[1] for r in rs)  # pooled runs are cut to their common length
+            sc = np.concatenate([r["values"][:, :n_e] for r in rs])
             x = rs[0]["x"][:n_e]
             st = np.array([mean_ci95(sc[:, e]) for e in range(n_e)])
             ax.plot(x, st[:, 0], color=f"C{i}", lw=2, label=f"{alg} ({sc.shape[0]} seeds)")
@@ -86,13 +82,7 @@ def main(argv=None) -> int:
         ax.set_ylabel("normalised score")
         ax.legend(fontsize=8)
     fig.tight_layout()
-    os.makedirs(args.out, exist_ok=True)
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    nio.atomic_write_bytes(os.path.join(args.out, "curves.png"), buf.getvalue())
+    nio.atomic_write_bytes(os.path.join(args.out, "curves.png"), nj.plotting.figure_png(fig))
 
     aggregate = []
     for alg in algs:

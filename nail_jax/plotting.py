@@ -8,17 +8,30 @@ import numpy as np
 from nail_jax.stats import mean_ci95
 
 
-def learning_curve_png(steps: np.ndarray, returns: np.ndarray, label: str, title: str,
-                       bc_returns: np.ndarray | None = None, expert_return: float | None = None,
-                       xlabel: str = "gradient steps") -> bytes:
-    """PNG bytes: mean return +- 95% CI over seeds against `xlabel` (gradient or environment steps), each seed as a thin line, and
-    the BC warm start's returns as a 95% band. steps [E], returns [seeds, E], bc_returns [seeds]."""
+def pyplot():
+    """matplotlib.pyplot on the headless Agg backend."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
+    return plt
+
+
+def figure_png(fig) -> bytes:
+    """The PNG bytes of a matplotlib figure, which is then closed."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    pyplot().close(fig)
+    return buf.getvalue()
+
+
+def learning_curve_png(steps: np.ndarray, returns: np.ndarray, label: str, title: str,
+                       bc_returns: np.ndarray | None = None, expert_return: float | None = None,
+                       xlabel: str = "gradient steps") -> bytes:
+    """PNG bytes: mean return +- 95% CI over seeds against `xlabel` (gradient or environment steps), each seed as a thin line, and
+    the BC warm start's returns as a 95% band. steps [E], returns [seeds, E], bc_returns [seeds]."""
+    fig, ax = pyplot().subplots(figsize=(6, 4), dpi=110)
     for r in returns:
         ax.plot(steps, r, color="C0", lw=0.6, alpha=0.35)
     stats = np.array([mean_ci95(returns[:, i]) for i in range(returns.shape[1])])
@@ -35,7 +48,4 @@ def learning_curve_png(steps: np.ndarray, returns: np.ndarray, label: str, title
     ax.set_title(title)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    return buf.getvalue()
+    return figure_png(fig)

@@ -19,12 +19,7 @@ from nail_jax import data as data_lib
 from nail_jax.errors import ConfigError, describe
 
 
-def _gym():
-    return gym
-
-
 def _make(env) -> Any:
-    gym = _gym()
     if isinstance(env, str):
         try:
             return gym.make(env)
@@ -35,7 +30,6 @@ def _make(env) -> Any:
 
 
 def _action_bounds(env) -> tuple[np.ndarray, np.ndarray]:
-    gym = _gym()
     space = env.action_space
     if not isinstance(space, gym.spaces.Box):
         raise ConfigError(describe("action space", "a continuous Box", type(space).__name__,
@@ -120,7 +114,7 @@ def collect_demonstrations(env, policy: Callable, num_episodes: int = 50, seed: 
         truncated=cat("truncated").astype(bool),
         episode_id=np.concatenate([np.full(len(e["obs"]), i, np.int32) for i, e in enumerate(eps)]),
         reward=cat("reward").astype(np.float32))
-    meta = {"env": env_id, "backend": "gymnasium", "gymnasium_version": _gym().__version__,
+    meta = {"env": env_id, "backend": "gymnasium", "gymnasium_version": gym.__version__,
             "obs_dim": int(t.obs.shape[1]), "act_dim": int(t.action.shape[1]), "num_trajectories": num_episodes,
             "trajectory_returns": returns.tolist(), "expert_return_mean": float(returns.mean()),
             "expert_return_std": float(returns.std()), "seed": seed, "source": "collect_demonstrations"}

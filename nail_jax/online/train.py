@@ -134,10 +134,9 @@ class OnlineProgram(NamedTuple):
     num_chunks: int
     data: ExpertData
     normalizer: data_lib.Normalizer
-    algorithm: Any  # exposes .policy (act_dim, hidden)
+    algorithm: sac_lib.SAC  # the policy step; exposes .policy (act_dim, hidden), as the offline Algorithm does
     config: OnlineConfig
     reward_model: RewardModel
-    sac: sac_lib.SAC
     iteration: Callable  # (carry, data) -> (carry, stats): one iteration without evaluation (benchmarks)
 
     def policy_params(self, carry: OnlineCarry):
@@ -253,7 +252,7 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
 
     init = with_matmul_precision(init, config.matmul_precision)
     chunk = with_matmul_precision(chunk, config.matmul_precision)
-    return OnlineProgram(init, chunk, config.iterations // config.eval_every, d, identity, sac, config, model, sac,
+    return OnlineProgram(init, chunk, config.iterations // config.eval_every, d, identity, sac, config, model,
                          with_matmul_precision(iteration, config.matmul_precision))
 
 
