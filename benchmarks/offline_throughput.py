@@ -47,7 +47,7 @@ def peak_memory_bytes():
     return None if not stats else stats.get("peak_bytes_in_use")
 
 
-def make_fused(alg, d: DeviceData, seeds: int, iterations: int, precision: str = "default", unroll: int = 1):
+def make_fused(alg, d: DeviceData, seeds: int, iterations: int, precision: str = "float32", unroll: int = 1):
     """Compile the fused path (`iterations` iterations in one call, vmapped over `seeds`, the state donated),
     with the library's matmul precision and scan unroll options.
     Returns (compile_s, run) where run() executes one call to completion and returns its seconds."""
@@ -76,10 +76,10 @@ def make_fused(alg, d: DeviceData, seeds: int, iterations: int, precision: str =
     return compile_s, run
 
 
-def time_loop(name, alg_kwargs, d: DeviceData, seeds: int, steps: int):
+def time_loop(name, alg_kwargs, d: DeviceData, seeds: int, steps: int, precision: str = "float32"):
     """seed-updates/s of a Python loop over steps and seeds calling a jitted single-seed update."""
     init, update = nj.make_update_fn(name, d.obs.shape[1], d.action.shape[1], **alg_kwargs)
-    update = jax.jit(update)
+    update = jax.jit(with_matmul_precision(update, precision))
     sample = jax.jit(lambda k: sample_batch(d, k, alg_kwargs["batch_size"]))
     states = [init(jax.random.key(i)) for i in range(seeds)]
     key = jax.random.key(0)
@@ -114,7 +114,9 @@ def main(argv=None):
     p.add_argument("--loop-max-seeds", type=int, default=64, help="largest seed count timed in the loop")
     p.add_argument("--sequential-max-seeds", type=int, default=8, help="largest seed count run one after another")
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--variant-precisions", nargs="*", default=["float32", "bfloat16"], choices=MATMUL_PRECISIONS,
+    p.add_argument("--precision", default="float32", choices=MATMUL_PRECISIONS,
+                   help="matmul precision of the sweep (the library's default: float32)")
+    p.add_argument("--variant-precisions", nargs="*", default=["tensorfloat32", "bfloat16"], choices=MATMUL_PRECISIONS,
                    help="extra fused ONAIL rows at the largest seed count, one per matmul precision")
     p.add_argument("--variant-unrolls", type=int, nargs="*", default=[2, 4],
                    help="extra fused ONAIL rows at the largest seed count, one per scan unroll")
@@ -156,25 +158,25 @@ def main(argv=None):
             alg_kwargs.update(critic_steps=args.critic_steps, actor_steps=args.actor_steps)
         single_run = None
         for seeds in args.seeds:
-            compile_s, run = make_fused(alg, d, seeds, iterations)
+            compile_s, run = make_fused(alg, d, seeds, iterations, args.precision)
             steps = iterations * alg.steps_per_iteration
             rows = [dict(mode="fused", rate=steps * seeds / float(np.median([run() for _ in range(args.repeats)])),
                          compile_s=compile_s)]
             if seeds == 1:
                 single_run = run
             if seeds <= args.loop_max_seeds:
-                rows.append(dict(mode="loop", rate=time_loop(name, alg_kwargs, d, seeds, args.loop_steps), compile_s=None))
+                rows.append(dict(mode="loop", rate=time_loop(name, alg_kwargs, d, seeds, args.loop_steps, args.precision), compile_s=None))
             if seeds <= args.sequential_max_seeds and single_run is not None:
                 total = sum(single_run() for _ in range(seeds))  # the single-seed program once per seed
                 rows.append(dict(mode="sequential", rate=steps * seeds / total, compile_s=None))
             for r in rows:
-                r.update(algorithm=name, seeds=seeds, peak_bytes=peak_memory_bytes(), precision="default", unroll=1)
+                r.update(algorithm=name, seeds=seeds, peak_bytes=peak_memory_bytes(), precision=args.precision, unroll=1)
                 report(r)
         if name != "onail":
             continue
         # The "make it fast" knobs, each measured alone against the default row above.
         seeds = max(args.seeds)
-        variants = [(p_, 1) for p_ in args.variant_precisions] + [("default", u) for u in args.variant_unrolls]
+        variants = [(p_, 1) for p_ in args.variant_precisions] + [(args.precision, u) for u in args.variant_unrolls]
         for precision, unroll in variants:
             compile_s, run = make_fused(alg, d, seeds, iterations, precision, unroll)
             steps = iterations * alg.steps_per_iteration

@@ -124,7 +124,7 @@ def main(argv=None):
     fx = xla_flops(args.obs_dim, args.act_dim, args.hidden, args.batch_size)
     mix = (args.critic_steps * fl["critic_step"] + args.actor_steps * fl["actor_step"]) / (
         args.critic_steps + args.actor_steps)
-    precisions = ["float32", "default", "bfloat16"]
+    precisions = ["float32", "tensorfloat32", "default", "bfloat16"]
     rates = matmul_rates(args.matmul_size, args.seeds, args.batch_size, args.hidden[0], precisions)
     result = {"device": dev_name, "jax": jax.__version__, "args": vars(args), "analytic_flops": fl,
               "xla_flops": fx, "flops_per_update": mix, "matmul": rates, "achieved": []}
@@ -143,16 +143,21 @@ def main(argv=None):
         if tp.get("device") != dev_name:
             print(f"note: {args.throughput} was measured on {tp.get('device')}, not {dev_name}")
         peak = {r["precision"]: r["tflops"] for r in rates if r["shape"] == "square"}
-        print(f"{'seeds':>6} {'mode':<24} {'seed-upd/s':>11} {'TFLOP/s':>8} {'of square-matmul peak':>22}")
+        layer = {r["precision"]: r["tflops"] for r in rates if r["shape"] == "vmapped layer"}
+        print(f"{'seeds':>6} {'mode':<30} {'seed-upd/s':>11} {'TFLOP/s':>8} {'of square peak':>15} "
+              f"{'of vmapped-layer rate':>22}")
         for row in tp["rows"]:
             if row["algorithm"] != "onail" or not row["mode"].startswith("fused"):
                 continue
             tf = row["rate"] * mix / 1e12
             prec = row.get("precision", "default")
             frac = tf / peak[prec] if prec in peak else float("nan")
+            frac_layer = tf / layer[prec] if prec in layer else float("nan")
             result["achieved"].append({"seeds": row["seeds"], "mode": row["mode"], "rate": row["rate"],
-                                       "tflops": tf, "fraction_of_peak": frac, "peak_precision": prec})
-            print(f"{row['seeds']:>6} {row['mode']:<24} {row['rate']:>11,.0f} {tf:>8.1f} {frac:>21.1%}")
+                                       "tflops": tf, "fraction_of_peak": frac, "fraction_of_vmapped_layer": frac_layer,
+                                       "peak_precision": prec})
+            print(f"{row['seeds']:>6} {row['mode']:<30} {row['rate']:>11,.0f} {tf:>8.1f} {frac:>15.1%} "
+                  f"{frac_layer:>22.1%}")
     atomic_write_json(args.out, result)
     print(f"wrote {args.out}")
     return result

@@ -47,8 +47,9 @@ def add_shared_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256], help="hidden layer widths of all networks")
     p.add_argument("--gamma", type=float, default=0.99, help="discount")
     p.add_argument("--seed", type=int, default=0, help="base seed: selects demos and derives the per-seed keys")
-    p.add_argument("--matmul-precision", choices=list(nj.precision.MATMUL_PRECISIONS), default="default",
-                   help="matmul input precision; parameters stay float32 (default: the backend's, TF32 on H100)")
+    p.add_argument("--matmul-precision", choices=list(nj.precision.MATMUL_PRECISIONS), default="float32",
+                   help="matmul input precision; parameters stay float32. Default float32 (exact); tensorfloat32 "
+                        "doubles O-NAIL's GPU throughput (see README, Benchmarks); 'default' is the backend's choice")
     p.add_argument("--output-dir", default=None, help="run folder (default runs/<algorithm>-<env>)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run in --output-dir")
     p.add_argument("--checkpoint-format", choices=["msgpack", "orbax"], default="msgpack",
@@ -94,6 +95,10 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--init-states", choices=["all", "first"], default="all",
                    help="s0 of the critic: all expert states (O-NAIL) or the first state of each trajectory")
     p.add_argument("--scan-unroll", type=int, default=1, help="gradient steps per lax.scan loop trip")
+    p.add_argument("--deferred-eval", action="store_true",
+                   help="roll out every evaluation point's policy in one batch after training (same returns; "
+                        "on a GPU much faster, since MJX rollouts are latency-bound); the progress bar then shows "
+                        "the loss")
     return p
 
 
@@ -133,7 +138,8 @@ def make_config(algorithm: str, args, ds: nj.Dataset) -> nj.TrainConfig:
     return nj.TrainConfig(algorithm=algorithm, algo=algo, bc=bc_cfg, iterations=args.iterations,
                           eval_every=args.eval_every, eval_episodes=args.eval_episodes,
                           episode_length=int(episode_length), init_states=args.init_states, split_seed=args.seed,
-                          matmul_precision=args.matmul_precision, scan_unroll=args.scan_unroll)
+                          matmul_precision=args.matmul_precision, scan_unroll=args.scan_unroll,
+                          deferred_eval=args.deferred_eval)
 
 
 def prepare_output_dir(path: str, overwrite: bool) -> None:
@@ -296,23 +302,31 @@ def drive(algorithm: str, args, argv, setup) -> int:
     compile_s = time.perf_counter() - t0
     print(f"compiled in {compile_s:.1f} s")
 
+    deferred = bool(getattr(program.config, "deferred_eval", False))
+    if deferred:  # the policy and evaluation key of every evaluation point, [seeds, ...] each, on the host
+        snap_params = jax.jit(jax.vmap(program.policy_params))
+        chunk_key = jax.jit(jax.vmap(lambda c: jax.random.key_data(program.chunk_eval_key(c))))
     t0 = time.perf_counter()
     if args.resume:
         carry, extra = (checkpoint.load_orbax if orbax_ckpt else checkpoint.load)(ckpt_path, carry_shape)
         carry = sh.shard_seeds(carry, mesh)
         history = [exp.metrics_cls(**{k: np.asarray(v) for k, v in h.items()}) for h in extra["history"]]
+        snapshots = [(s["params"], np.asarray(s["key"])) for s in extra.get("snapshots", [])]
         done, prior_wall = int(extra["chunks_done"]), float(extra["wall_time_s"])
         print(f"resuming from evaluation {done}/{program.num_chunks} in {out}")
     else:
         carry, m0 = init_c(keys, data)
         history, done, prior_wall = [sh.to_host(m0)], 0, 0.0
+        snapshots = [(sh.to_host(snap_params(carry)), np.asarray(jax.vmap(
+            lambda k: jax.random.key_data(program.init_eval_key(k)))(keys)))] if deferred else []
 
     def save_checkpoint(n_done):
         host_carry = sh.to_host(carry)
         if not is_main:
             return
         extra = {"chunks_done": n_done, "wall_time_s": prior_wall + time.perf_counter() - t0,
-                 "history": [{k: np.asarray(v) for k, v in h._asdict().items()} for h in history]}
+                 "history": [{k: np.asarray(v) for k, v in h._asdict().items()} for h in history],
+                 "snapshots": [{"params": p_, "key": k_} for p_, k_ in snapshots]}
         if orbax_ckpt:
             checkpoint.save_orbax(ckpt_path, host_carry, extra, step=n_done)
         else:
@@ -327,14 +341,20 @@ def drive(algorithm: str, args, argv, setup) -> int:
     try:
         with tqdm(total=program.num_chunks, initial=done, desc=algorithm, unit="eval", dynamic_ncols=True) as bar:
             for i in range(done, program.num_chunks):
+                k_eval = np.asarray(chunk_key(carry)) if deferred else None
                 carry, m = chunk_c(carry, data)
                 m = sh.to_host(m)  # the only host transfer: one small record per evaluation
                 history.append(m)
+                if deferred:
+                    snapshots.append((sh.to_host(snap_params(carry)), k_eval))
                 save_checkpoint(i + 1)
                 step = int(np.max(getattr(m, exp.x_field)))
-                loggers.log(m, step, {"normalized_score/mean": float(np.nanmean(
+                loggers.log(m, step, {} if deferred else {"normalized_score/mean": float(np.nanmean(
                     normalized_score(m.stochastic_return, *references)))})
-                bar.set_postfix(ret=f"{np.nanmean(m.stochastic_return):.1f}")
+                if deferred:
+                    bar.set_postfix(loss=f"{float(np.nanmean(m.actor_loss)):.3g}")
+                else:
+                    bar.set_postfix(ret=f"{np.nanmean(m.stochastic_return):.1f}")
                 bar.update()
                 if stop.signum is not None:
                     print(f"\ninterrupted (signal {stop.signum}) after evaluation {i + 1}/{program.num_chunks}; "
@@ -344,6 +364,8 @@ def drive(algorithm: str, args, argv, setup) -> int:
     finally:
         stop.restore()
         loggers.close()
+    if deferred:
+        history = evaluate_snapshots(program, snapshots, history, mesh)
     jax.block_until_ready(carry)
     wall_s = prior_wall + time.perf_counter() - t0
 
@@ -352,6 +374,21 @@ def drive(algorithm: str, args, argv, setup) -> int:
     if is_main:
         write_outputs(out, algorithm, env_name, ds, exp, carry, metrics, wall_s, compile_s, device)
     return 0
+
+
+def evaluate_snapshots(program, snapshots, history, mesh):
+    """Fill the returns of every evaluation point (NaN under `deferred_eval`) from one batched rollout of all
+    their policies: [seeds, evals] environments at once."""
+    from nail_jax import sharding as sh
+
+    t = time.perf_counter()
+    stack = lambda *xs: np.stack(xs, axis=1)  # [seeds, evals, ...]
+    params = sh.shard_seeds(jax.tree.map(stack, *[p for p, _ in snapshots]), mesh)
+    keys = sh.shard_seeds(jax.random.wrap_key_data(stack(*[k for _, k in snapshots])), mesh)
+    r_s, r_d = (np.asarray(x) for x in jax.jit(jax.vmap(program.evaluate_deferred))(params, keys))
+    print(f"evaluated {r_s.shape[1]} evaluation points x {r_s.shape[0]} seeds in one rollout: "
+          f"{time.perf_counter() - t:.1f} s (compile included)")
+    return [h._replace(stochastic_return=r_s[:, e], deterministic_return=r_d[:, e]) for e, h in enumerate(history)]
 
 
 CSV_NAMES = {"stochastic_return": "return_stochastic", "deterministic_return": "return_deterministic"}

@@ -4,8 +4,12 @@
     python -m experiments.make_experts --env=halfcheetah --trainer=sac --env-steps=1000000 --output-dir=experts/
     python -m experiments.make_experts --env=halfcheetah --from-params=experts/halfcheetah_expert.msgpack
 
-With --trainer=sac an expert is trained with the project's SAC on the Brax environment (checkpointed
-after every evaluation, so --resume continues it), its policy is saved, and demonstrations are rolled out.
+With --trainer=sac or --trainer=ppo an expert is trained with the project's SAC or PPO on the Brax environment
+(checkpointed after every chunk, so --resume continues it), its policy is saved, and demonstrations are rolled
+out. SAC is sample-efficient and trained the CPU experts; PPO with thousands of environments suits a GPU:
+
+    python -m experiments.make_experts --env=ant --trainer=ppo --env-steps=100000000 --num-envs=4096 \\
+        --unroll-length=10 --reward-scale=10 --eval-every=5000000 --output-dir=experts/
 --from-params skips training and rolls out a saved expert.
 """
 from __future__ import annotations
@@ -14,6 +18,7 @@ import argparse
 import os
 import shlex
 import sys
+from typing import Callable, NamedTuple
 
 import jax
 
@@ -30,10 +35,17 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="PRNG seed")
     p.add_argument("--output", default=None, help="output .npz (default: the bundled package data path)")
     p.add_argument("--backend", default="mjx", help="Brax physics backend")
-    p.add_argument("--trainer", choices=["sac"], default=None, help="train an expert first (Brax envs)")
-    p.add_argument("--env-steps", type=int, default=1_000_000, help="SAC environment steps")
-    p.add_argument("--num-envs", type=int, default=4, help="SAC parallel environments")
-    p.add_argument("--eval-every", type=int, default=50_000, help="env steps between expert evaluations")
+    p.add_argument("--trainer", choices=["sac", "ppo"], default=None,
+                   help="train an expert first: sac (sample-efficient, CPU) or ppo (thousands of envs, GPU)")
+    p.add_argument("--env-steps", type=int, default=1_000_000, help="training environment steps")
+    p.add_argument("--num-envs", type=int, default=None, help="parallel environments (default: sac 4, ppo 2048)")
+    p.add_argument("--eval-every", type=int, default=50_000,
+                   help="env steps per logged, checkpointed chunk (SAC also evaluates there)")
+    p.add_argument("--unroll-length", type=int, default=20, help="PPO: steps per environment per iteration")
+    p.add_argument("--discount", type=float, default=0.97, help="PPO: discount gamma")
+    p.add_argument("--entropy-cost", type=float, default=1e-2, help="PPO: entropy bonus weight")
+    p.add_argument("--learning-rate", type=float, default=3e-4, help="PPO: Adam step size")
+    p.add_argument("--reward-scale", type=float, default=1.0, help="PPO: reward multiplier")
     p.add_argument("--output-dir", default="experts", help="where the trained expert and its log go")
     p.add_argument("--resume", action="store_true", help="continue SAC training from --output-dir's checkpoint")
     p.add_argument("--from-params", default=None, help="roll out this saved expert policy (.msgpack) instead")
@@ -45,8 +57,8 @@ def main(argv=None) -> int:
     k_demo, k_rand = jax.random.split(key)
     meta = {"env": args.env, "backend": "jax" if args.env == "pointmass" else args.backend, "seed": args.seed,
             "policy": "deterministic" if args.deterministic else "stochastic", "command": command}
-    if args.trainer == "sac":
-        args.from_params = train_sac_expert(args, env, T)
+    if args.trainer:
+        args.from_params = train_expert(args, env, T)
     if args.from_params:
         from nail_jax.io import load_policy
 
@@ -59,7 +71,7 @@ def main(argv=None) -> int:
         act = experts.pointmass_expert(0.0 if args.deterministic else args.noise_std)
         meta["source"] = "nail_jax.experts.pointmass_expert"
     else:
-        p.error(f"--env={args.env}: pass --trainer=sac to train an expert, or --from-params=EXPERT.msgpack")
+        p.error(f"--env={args.env}: pass --trainer=sac or --trainer=ppo to train an expert, or --from-params=EXPERT.msgpack")
     ds = experts.collect_demonstrations(env, act, k_demo, args.num_trajectories, T, meta)
     ds.metadata["random_return"] = experts.random_policy_return(env, k_rand, args.num_trajectories, T)
     analytic = args.env == "pointmass" and not (args.trainer or args.from_params)
@@ -79,12 +91,13 @@ def _training_record(params_path: str, env_name: str) -> dict:
 
     with open(params_path, "rb") as f:
         rec = json.loads(serialization.msgpack_restore(f.read())["meta"])
-    log = os.path.join(os.path.dirname(params_path), f"{env_name}_sac_log.jsonl")
+    log = os.path.join(os.path.dirname(params_path), f"{env_name}_{rec.get('trainer', 'sac')}_log.jsonl")
     if os.path.exists(log):
         with open(log) as f:
             last = json.loads(f.read().strip().splitlines()[-1])
-        rec.update(train_env_steps=last["env_steps"], train_wall_s=last["wall_s"], train_device="CPU"
-                   if jax.devices()[0].platform == "cpu" else jax.devices()[0].device_kind)
+        # Older logs did not record their device; they were all made on the CPU.
+        rec.update(train_env_steps=last["env_steps"], train_wall_s=last["wall_s"],
+                   train_device=last.get("device", "CPU"))
     return rec
 
 
@@ -100,46 +113,99 @@ def _versions() -> dict:
     return out
 
 
-def train_sac_expert(args, env, episode_length) -> str:
-    """Train with SAC in chunks (checkpointed), log each evaluation, save the policy; return its path."""
+class Trainer(NamedTuple):
+    """What the shared training loop needs from an RL trainer (SAC or PPO) to run, log and checkpoint it."""
+
+    name: str
+    hidden: tuple
+    log_std_max: float
+    num_chunks: int
+    init: Callable  # key -> state
+    chunk: Callable  # state -> (state, {metric: scalar})   (jitted, state donated)
+    saved: Callable  # state -> the pytree a checkpoint keeps
+    restore: Callable  # (saved pytree, key) -> state
+    policy: Callable  # state -> (policy params, Normalizer)
+
+
+def _sac_trainer(args, env, episode_length) -> Trainer:
+    from nail_jax.experts_sac import make_expert_program
+    from nail_jax.rl.sac import SACConfig
+
+    n = args.num_envs or 4
+    cfg = SACConfig(num_envs=n, episode_length=episode_length, updates_per_iteration=n)
+    prog = make_expert_program(env, cfg, args.env_steps, eval_every_env_steps=args.eval_every)
+    identity = data.Normalizer.identity(env.observation_size)
+
+    def chunk(state):
+        state, (r_s, r_d, m) = prog.chunk(state)
+        return state, {"env_steps": state.env_steps, "return_stochastic": r_s, "return_deterministic": r_d, **m}
+
+    return Trainer("sac", cfg.hidden, cfg.log_std_max, prog.num_chunks, jax.jit(prog.init),
+                   jax.jit(chunk, donate_argnums=0), lambda s: s, lambda tree, key: tree,
+                   lambda s: (s.policy_params, identity))
+
+
+def _ppo_trainer(args, env, episode_length) -> Trainer:
+    from nail_jax.rl.ppo import PPOConfig, make_ppo
+
+    cfg = PPOConfig(num_envs=args.num_envs or 2048, episode_length=episode_length, unroll_length=args.unroll_length,
+                    gamma=args.discount, entropy_cost=args.entropy_cost, lr=args.learning_rate,
+                    reward_scale=args.reward_scale)
+    ppo = make_ppo(cfg, env)
+    per_iter = cfg.num_envs * cfg.unroll_length
+    iters = max(1, args.eval_every // per_iter)
+    num_chunks = max(1, args.env_steps // (iters * per_iter))
+
+    def chunk(state):
+        state, ms = jax.lax.scan(lambda s, _: ppo.iteration(s), state, None, length=iters)
+        m = {k: v.mean() for k, v in ms.items() if k != "train_return"}
+        return state, {"env_steps": state.learner.env_steps, "return_train": ms["train_return"][-1], **m}
+
+    # Environments are not checkpointed (they are large and PPO needs no history): a resumed run resets them.
+    return Trainer("ppo", cfg.hidden, cfg.log_std_max, num_chunks, jax.jit(ppo.init), jax.jit(chunk, donate_argnums=0),
+                   lambda s: (s.learner, s.key), lambda tree, key: ppo.reset_envs(tree[0], tree[1]),
+                   lambda s: (s.learner.policy_params, ppo.normalizer(s.learner.obs_stats)))
+
+
+def train_expert(args, env, episode_length) -> str:
+    """Train with `--trainer` in chunks (checkpointed after each), log each chunk, save the policy; return its path."""
     import json
     import time
 
     from nail_jax import checkpoint, io as nio
-    from nail_jax.experts_sac import make_expert_program
-    from nail_jax.rl.sac import SACConfig
 
     os.makedirs(args.output_dir, exist_ok=True)
-    cfg = SACConfig(num_envs=args.num_envs, episode_length=episode_length, updates_per_iteration=args.num_envs)
-    prog = make_expert_program(env, cfg, args.env_steps, eval_every_env_steps=args.eval_every)
-    init, chunk = jax.jit(prog.init), jax.jit(prog.chunk, donate_argnums=0)
-    ckpt = os.path.join(args.output_dir, f"{args.env}_sac_checkpoint.msgpack")
-    log_path = os.path.join(args.output_dir, f"{args.env}_sac_log.jsonl")
-    t0 = time.perf_counter()
+    tr = (_sac_trainer if args.trainer == "sac" else _ppo_trainer)(args, env, episode_length)
+    ckpt = os.path.join(args.output_dir, f"{args.env}_{tr.name}_checkpoint.msgpack")
+    log_path = os.path.join(args.output_dir, f"{args.env}_{tr.name}_log.jsonl")
+    policy_path = os.path.join(args.output_dir, f"{args.env}_expert.msgpack")
     key = jax.random.key(args.seed)
     done = 0
+    t0 = time.perf_counter()
     if args.resume and os.path.exists(ckpt):
-        # The checkpoint only needs the state's structure; running the random warm-up again would be wasted.
-        state, extra = checkpoint.load(ckpt, jax.eval_shape(prog.init, key))
-        done = int(extra["chunks_done"])
+        # The checkpoint only needs the state's structure; running the trainer's initialisation would be wasted.
+        saved, extra = checkpoint.load(ckpt, tr.saved(jax.eval_shape(tr.init, key)))
+        state, done = tr.restore(saved, jax.random.fold_in(key, int(extra["chunks_done"]))), int(extra["chunks_done"])
+        t0 -= float(extra.get("wall_s", 0.0))
     else:
-        state = init(key)
-    print(f"SAC expert on {args.env}: {prog.num_chunks} chunks of {prog.env_steps_per_chunk} env steps", flush=True)
-    for i in range(done, prog.num_chunks):
-        state, (r_s, r_d, m) = chunk(state)
-        rec = {"chunk": i + 1, "env_steps": int(state.env_steps), "return_stochastic": float(r_s),
-               "return_deterministic": float(r_d), "wall_s": time.perf_counter() - t0,
-               **{k: float(v) for k, v in m.items()}}
+        state = tr.init(key)
+    device = "CPU" if jax.devices()[0].platform == "cpu" else jax.devices()[0].device_kind
+    print(f"{tr.name.upper()} expert on {args.env} ({device}): {tr.num_chunks} chunks", flush=True)
+    for i in range(done, tr.num_chunks):
+        state, m = tr.chunk(state)
+        rec = {"chunk": i + 1, **{k: (int(v) if k == "env_steps" else float(v)) for k, v in m.items()},
+               "wall_s": time.perf_counter() - t0, "device": device}
         with open(log_path, "a") as f:
             f.write(json.dumps(rec) + "\n")
         print(json.dumps(rec), flush=True)
-        checkpoint.save(ckpt, state, {"chunks_done": i + 1})
-        path = os.path.join(args.output_dir, f"{args.env}_expert.msgpack")
-        nio.save_policy(path, state.policy_params, data.Normalizer.identity(env.observation_size), env.action_size,
-                        cfg.hidden, {"env": args.env, "env_steps": int(state.env_steps), "trainer": "sac",
-                                     "train_command": " ".join(["python -m experiments.make_experts"] + sys.argv[1:]),
-                                     "return_deterministic": float(r_d), "log_std_max": cfg.log_std_max})
-    return os.path.join(args.output_dir, f"{args.env}_expert.msgpack")
+        checkpoint.save(ckpt, tr.saved(state), {"chunks_done": i + 1, "wall_s": rec["wall_s"]})
+        params, norm = tr.policy(state)
+        nio.save_policy(policy_path, params, norm, env.action_size, tr.hidden,
+                        {"env": args.env, "env_steps": rec["env_steps"], "trainer": tr.name,
+                         "train_command": " ".join(["python -m experiments.make_experts"] + sys.argv[1:]),
+                         "log_std_max": tr.log_std_max,
+                         **{k: rec[k] for k in ("return_deterministic", "return_train") if k in rec}})
+    return policy_path
 
 
 if __name__ == "__main__":

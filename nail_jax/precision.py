@@ -4,10 +4,12 @@ Parameters and optimiser states stay float32 whatever is chosen here; only the i
 multiplications are rounded. The choice is applied at trace time (`jax.default_matmul_precision`), so it
 is part of the compiled program and costs nothing at run time.
 
-  "default"  the backend's default: TF32 tensor-core matmuls on NVIDIA Ampere/Hopper, float32 on CPU
-  "float32"  true float32 matmuls (slowest on GPU; bit-for-bit the CPU semantics)
+  "float32"  true float32 matmuls: the library's default, for correctness (bit-for-bit the CPU semantics)
+  "default"  the backend's default: on NVIDIA Hopper XLA then runs float32 matmuls as TF32 (measured on an
+             H200: the same speed as "tensorfloat32"), float32 on CPU
   "tensorfloat32"  10-bit-mantissa inputs, float32 accumulation
-  "bfloat16" bfloat16 inputs, float32 accumulation (fastest; least accurate)
+  "bfloat16" the lowest setting (jax.lax.Precision.DEFAULT): bfloat16 passes on TPU; on NVIDIA GPUs XLA runs
+             float32 inputs at this setting as TF32 too (measured on an H200: the same speed as TF32)
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ MATMUL_PRECISIONS = ("default", "float32", "tensorfloat32", "bfloat16")
 def check_matmul_precision(precision: str) -> None:
     if precision not in MATMUL_PRECISIONS:
         raise ConfigError(describe("matmul_precision", f"one of {list(MATMUL_PRECISIONS)}", repr(precision),
-                                   "pass matmul_precision='default'"))
+                                   "pass matmul_precision='float32'"))
 
 
 def with_matmul_precision(fn: Callable, precision: str) -> Callable:

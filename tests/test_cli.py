@@ -111,7 +111,7 @@ def test_offline_benchmark_and_roofline_tiny_modes_write_their_tables(tmp_path, 
     saved = json.loads(out.read_text())
     modes = {(r["algorithm"], r["seeds"], r["mode"]) for r in saved["rows"]}
     assert ("onail", 2, "fused") in modes and ("onail", 2, "loop") in modes and ("onail", 2, "sequential") in modes
-    assert ("onail", 2, "fused precision=float32") in modes and ("onail", 2, "fused unroll=2") in modes
+    assert ("onail", 2, "fused precision=tensorfloat32") in modes and ("onail", 2, "fused unroll=2") in modes
     assert all(r["rate"] > 0 for r in saved["rows"]) and saved["device"] == "CPU"
     assert "seed-updates/s" in capsys.readouterr().out
 
@@ -152,3 +152,21 @@ def test_paper_grid_runs_resumes_per_configuration_and_reports(tmp_path, capsys)
     rows = json.loads((rep / "results.json").read_text())
     assert rows[0]["algorithm"] == "bc" and rows[0]["num_demos"] == 4 and (rep / "pointmass.png").exists()
     assert "| pointmass | 4 | bc | 2 |" in (rep / "results.md").read_text()
+
+
+def test_deferred_eval_matches_in_loop_eval_and_survives_resume(tmp_path, capsys):
+    flags = ["--env=pointmass"] + TINY + ALGO_FLAGS["onail"]
+    assert run("onail", "", flags + [f"--output-dir={tmp_path / 'loop'}"]) == 0
+    late = tmp_path / "late"
+    assert run("onail", "", flags + [f"--output-dir={late}", "--deferred-eval"]) == 0
+    assert "evaluation points x 2 seeds in one rollout" in capsys.readouterr().out
+
+    def returns(path):
+        rows = [r.split(",") for r in (path / "metrics.csv").read_text().strip().splitlines()[1:]]
+        return np.array([[float(x) for x in r[5:8]] for r in rows])  # stochastic, deterministic, normalised
+
+    np.testing.assert_allclose(returns(late), returns(tmp_path / "loop"), rtol=1e-4, atol=1e-4)
+    # The snapshots live in the checkpoint: resuming the finished run evaluates them again, to the same file.
+    before = (late / "metrics.csv").read_text()
+    assert run("onail", "", ["--resume", str(late)]) == 0
+    assert (late / "metrics.csv").read_text() == before

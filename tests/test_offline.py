@@ -285,3 +285,16 @@ def test_same_seed_same_device_is_bit_identical(pointmass):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     _, m3 = jax.jit(nj.make_train(cfg, ds, env))(jax.random.key(8))
     assert not np.array_equal(np.asarray(m1.stochastic_return), np.asarray(m3.stochastic_return))
+
+
+@pytest.mark.parametrize("algorithm", ["onail", "bc"])
+def test_deferred_evaluation_gives_the_in_loop_returns(pointmass, algorithm):
+    """deferred_eval rolls out the same policies with the same keys after training, all in one batch."""
+    ds, env = pointmass
+    keys = jax.random.split(jax.random.key(3), 2)
+    _, m_loop = jax.jit(jax.vmap(nj.make_train(_tiny_config(algorithm), ds, env)))(keys)
+    _, m_late = jax.jit(jax.vmap(nj.make_train(_tiny_config(algorithm, deferred_eval=True), ds, env)))(keys)
+    assert np.all(np.isfinite(m_late.stochastic_return))
+    np.testing.assert_allclose(m_late.stochastic_return, m_loop.stochastic_return, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(m_late.deterministic_return, m_loop.deterministic_return, rtol=1e-4, atol=1e-4)
+    np.testing.assert_array_equal(m_late.gradient_steps, m_loop.gradient_steps)

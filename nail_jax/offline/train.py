@@ -40,8 +40,13 @@ class TrainConfig:
     bc_warm_start: bool = True
     split_seed: int = 0  # the train/validation split of trajectories
     # Performance knobs (benchmarks/README measure them); neither changes the maths.
-    matmul_precision: str = "default"  # see nail_jax.precision: "default" | "float32" | "tensorfloat32" | "bfloat16"
+    matmul_precision: str = "float32"  # see nail_jax.precision: "float32" | "tensorfloat32" | "bfloat16" | "default"
     scan_unroll: int = 1  # gradient steps per iteration of each phase's lax.scan loop
+    # Evaluate after training instead of at each evaluation point: the policy and PRNG key of every point are
+    # kept and all points are rolled out in one batched rollout. The returns equal those of in-loop evaluation;
+    # on a GPU, where a 1000-step MJX rollout costs about the same for 10 or 10,000 environments (the steps
+    # are sequential and latency-bound), this makes evaluation almost free.
+    deferred_eval: bool = False
 
     def resolved_algo(self):
         if self.algorithm not in ALGORITHMS:
@@ -108,8 +113,17 @@ class TrainProgram(NamedTuple):
     algorithm: Algorithm
     config: TrainConfig
 
+    evaluate: Callable[[Any, Array], tuple[Array, Array]]  # (policy params, key) -> (stochastic, deterministic) return
+    init_eval_key: Callable[[Array], Array]  # the evaluation key `init(key)` uses
+    chunk_eval_key: Callable[[Carry], Array]  # the evaluation key `chunk(carry)` uses
+
     def policy_params(self, carry: Carry):
         return carry.state.best_params if self.config.algorithm == "bc" else carry.state.policy_params
+
+    def evaluate_deferred(self, params, keys: Array) -> tuple[Array, Array]:
+        """Returns of the policies of E evaluation points (params and keys with a leading axis [E, ...]) in one
+        batched rollout; with `deferred_eval` these fill the NaN returns of the metrics. Returns two [E] arrays."""
+        return jax.vmap(self.evaluate)(params, keys)
 
 
 def prepare_data(config: TrainConfig, dataset: data_lib.Dataset) -> tuple[DeviceData, data_lib.Normalizer]:
@@ -187,6 +201,13 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
                               config.episode_length)
         return r.stochastic_return, r.deterministic_return
 
+    def evaluate_in_loop(params, key):
+        if env is None or config.deferred_eval:
+            return nan, nan
+        r = envs_lib.evaluate(env, alg.policy_apply, params, norm_dev, key, config.eval_episodes,
+                              config.episode_length)
+        return r.stochastic_return, r.deterministic_return
+
     def bc_block_fn(dd: DeviceData):
         return bc.make_block(bc_alg, lambda k: sample_batch(dd, k, config.bc.batch_size), dd.val_obs, dd.val_action)
 
@@ -197,7 +218,7 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
         return es
 
     def metrics(steps, params, key, critic_loss=nan, actor_loss=nan, val=nan, diverged=None):
-        r_s, r_d = evaluate(params, key)
+        r_s, r_d = evaluate_in_loop(params, key)
         return EvalMetrics(jnp.asarray(steps, jnp.int32), r_s, r_d, critic_loss, actor_loss, val, diverged)
 
     if config.algorithm == "bc":
@@ -252,9 +273,13 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
             m = metrics(carry.bc_steps + state.step, state.policy_params, k_eval, ls[-1, 0], ls[-1, -1], diverged=div)
             return Carry(state, k_next, carry.bc_steps, div), m
 
+    # The keys the evaluations inside init / chunk draw (their splits above), for deferred evaluation.
+    init_eval_key = lambda key: jax.random.split(key, 3 if config.algorithm == "bc" else 4)[-2]
+    chunk_eval_key = lambda carry: jax.random.split(carry.key, 3)[2]
     init = with_matmul_precision(init, config.matmul_precision)
     chunk = with_matmul_precision(chunk, config.matmul_precision)
-    return TrainProgram(init, chunk, config.iterations // config.eval_every, d, norm, alg, config)
+    return TrainProgram(init, chunk, config.iterations // config.eval_every, d, norm, alg, config,
+                        with_matmul_precision(evaluate, config.matmul_precision), init_eval_key, chunk_eval_key)
 
 
 def make_train(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Callable:
@@ -269,8 +294,22 @@ def make_train(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Call
 
     def train(key: Array):
         carry, m0 = program.init(key, program.data)
-        carry, ms = jax.lax.scan(lambda c, _: program.chunk(c, program.data), carry, None, length=program.num_chunks)
-        all_m = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), m0, ms)
+        params0 = program.policy_params(carry)
+
+        deferred = config.deferred_eval and env is not None
+        stack = lambda first, rest: jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
+
+        def chunk(c, _):
+            k_eval = program.chunk_eval_key(c)
+            c, m = program.chunk(c, program.data)
+            return c, (m, (program.policy_params(c), k_eval) if deferred else None)
+
+        carry, (ms, snaps) = jax.lax.scan(chunk, carry, None, length=program.num_chunks)
+        all_m = stack(m0, ms)
+        if deferred:
+            params, keys = stack((params0, program.init_eval_key(key)), snaps)
+            r_s, r_d = program.evaluate_deferred(params, keys)
+            all_m = all_m._replace(stochastic_return=r_s, deterministic_return=r_d)
         return carry.state, all_m
 
     train.program = program

@@ -55,7 +55,7 @@ class OnlineConfig:
     eval_every: int = 1
     eval_episodes: int = 10
     episode_length: int = 1000
-    matmul_precision: str = "default"
+    matmul_precision: str = "float32"  # see nail_jax.precision
 
     @property
     def env_steps_per_iteration(self) -> int:
