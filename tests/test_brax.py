@@ -24,7 +24,8 @@ def test_brax_hopper_demos_and_onail_evaluation():
     cfg = nj.TrainConfig(
         algorithm="onail", algo=nj.ONAILConfig(hidden=(16, 16), batch_size=16, critic_steps=5, actor_steps=5),
         bc=nj.BCConfig(hidden=(16, 16), batch_size=16, max_steps=20, eval_interval_steps=10),
-        iterations=2, eval_every=1, eval_episodes=2, episode_length=40)
+        iterations=2, eval_every=1, eval_episodes=2, episode_length=40,
+        deferred_eval=True)  # one MJX rollout in the program instead of two (init's and chunk's): half the compile
     _, m = jax.jit(nj.make_train(cfg, ds, env))(jax.random.key(0))
     assert m.stochastic_return.shape == (3,)
     assert np.all(np.isfinite(m.stochastic_return)) and np.all(np.isfinite(m.deterministic_return))

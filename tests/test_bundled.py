@@ -45,6 +45,13 @@ def test_shipped_expert_reproduces_its_return_on_cpu(name):
     m = ds.metadata
     act = load_policy(nj.data.bundled_path(name).replace(".npz", "_expert.msgpack"))
     env = nj.envs.make_env(name, m["backend"])
-    ret = nj.envs.rollout_returns(env, lambda obs, k: act(obs, k), jax.random.key(123), 1, m["episode_length"])
-    lo = m["expert_return_mean"] - 4 * m["expert_return_std"] - 0.1 * abs(m["expert_return_mean"])
-    assert float(ret[0]) > lo, (float(ret[0]), m["expert_return_mean"], m["expert_return_std"])
+    T = 250  # a short trajectory keeps the CPU test cheap; compare with the demos' first T steps
+    # jitted: run eagerly, the MJX reset would dispatch (and compile) op by op, several times slower
+    rollout = jax.jit(lambda k: nj.envs.rollout_returns(env, lambda obs, kk: act(obs, kk), k, 1, T))
+    ret = float(rollout(jax.random.key(123))[0])
+    t = ds.transitions
+    ep = np.asarray(t.episode_id)
+    starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
+    partial = np.array([np.asarray(t.reward)[s:s + T][ep[s:s + T] == ep[s]].sum() for s in starts])
+    lo = partial.mean() - 4 * partial.std() - 0.1 * abs(partial.mean())
+    assert ret > lo, (ret, partial.mean(), partial.std())

@@ -77,7 +77,22 @@ def make_env(name: str, backend: str = "mjx"):
         raise ConfigError(describe("backend", f"one of {list(BRAX_BACKENDS)}", repr(backend), "use --backend=mjx"))
     from brax import envs as brax_envs  # imported lazily: Brax takes seconds to import
 
-    return brax_envs.get_environment(name, backend=backend)
+    return _with_shape_inferred_obs_size(brax_envs.get_environment(name, backend=backend))
+
+
+def _with_shape_inferred_obs_size(env):
+    """`env` whose `observation_size` comes from shape inference. Brax's own property runs `reset` eagerly,
+    primitive by primitive, each compiled on its own: about 50 s on a 2-core CPU, paid by every caller."""
+    import functools
+
+    from brax.envs.base import Wrapper
+
+    class ShapeInferredObsSize(Wrapper):
+        @functools.cached_property
+        def observation_size(self) -> int:
+            return int(jax.eval_shape(self.env.reset, jax.random.PRNGKey(0)).obs.shape[-1])
+
+    return ShapeInferredObsSize(env)
 
 
 class EvalResult(NamedTuple):
