@@ -70,7 +70,7 @@ cases = [
     ("gamma outside [0, 1)", lambda: nj.make_update_fn("valuedice", 3, 1, gamma=1.0)),
     ("batch larger than the dataset", lambda: nj.make_train(nj.TrainConfig(algo=nj.ONAILConfig(batch_size=10_000)), ds)),
     ("--num-demos larger than the dataset", lambda: nj.data.select_trajectories(ds, 7)),
-    ("no bundled demos for an env", lambda: nj.load_demos("ant")),
+    ("no bundled demos for an env", lambda: nj.load_demos("humanoid")),
     ("output dir holds another run", lambda: cli(["--env=pointmass", f"--output-dir={d}/run"])),
     ("--resume of a folder with no run", lambda: cli(["--resume", f"{d}/nowhere"])),
     ("D4RL file that is not hdf5", lambda: nj.data.load(f"{d}/bad.hdf5")),

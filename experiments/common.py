@@ -364,10 +364,12 @@ def drive(algorithm: str, args, argv, setup) -> int:
     finally:
         stop.restore()
         loggers.close()
+    eval_compile_s = 0.0
     if deferred:
-        history = evaluate_snapshots(program, snapshots, history, mesh)
+        history, eval_compile_s = evaluate_snapshots(program, snapshots, history, mesh)
     jax.block_until_ready(carry)
-    wall_s = prior_wall + time.perf_counter() - t0
+    wall_s = prior_wall + time.perf_counter() - t0 - eval_compile_s  # run time: compiles are reported apart
+    compile_s += eval_compile_s
 
     metrics = jax.tree.map(lambda *xs: np.stack(xs, axis=1), *history)  # [seeds, evals]
     carry = sh.to_host(carry)
@@ -381,14 +383,18 @@ def evaluate_snapshots(program, snapshots, history, mesh):
     their policies: [seeds, evals] environments at once."""
     from nail_jax import sharding as sh
 
-    t = time.perf_counter()
     stack = lambda *xs: np.stack(xs, axis=1)  # [seeds, evals, ...]
     params = sh.shard_seeds(jax.tree.map(stack, *[p for p, _ in snapshots]), mesh)
     keys = sh.shard_seeds(jax.random.wrap_key_data(stack(*[k for _, k in snapshots])), mesh)
-    r_s, r_d = (np.asarray(x) for x in jax.jit(jax.vmap(program.evaluate_deferred))(params, keys))
+    t = time.perf_counter()
+    compiled = jax.jit(jax.vmap(program.evaluate_deferred)).lower(params, keys).compile()
+    compile_s = time.perf_counter() - t
+    t = time.perf_counter()
+    r_s, r_d = (np.asarray(x) for x in compiled(params, keys))
     print(f"evaluated {r_s.shape[1]} evaluation points x {r_s.shape[0]} seeds in one rollout: "
-          f"{time.perf_counter() - t:.1f} s (compile included)")
-    return [h._replace(stochastic_return=r_s[:, e], deterministic_return=r_d[:, e]) for e, h in enumerate(history)]
+          f"{time.perf_counter() - t:.1f} s + compile {compile_s:.1f} s")
+    return [h._replace(stochastic_return=r_s[:, e], deterministic_return=r_d[:, e])
+            for e, h in enumerate(history)], compile_s
 
 
 CSV_NAMES = {"stochastic_return": "return_stochastic", "deterministic_return": "return_deterministic"}

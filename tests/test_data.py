@@ -151,8 +151,8 @@ def test_file_errors(tmp_path):
     np.savez(tmp_path / "odd.npz", foo=np.zeros(3))
     with pytest.raises(DatasetError, match=r"found \['foo'\]"):
         data.load(str(tmp_path / "odd.npz"))
-    with pytest.raises(DatasetError, match="bundled dataset for 'ant'"):
-        data.load_demos("ant")
+    with pytest.raises(DatasetError, match="bundled dataset for 'humanoid'"):
+        data.load_demos("humanoid")
 
 
 def test_bundled_pointmass_demos_are_sound():
