@@ -167,6 +167,17 @@ def _ppo_trainer(args, env, episode_length) -> Trainer:
                    lambda s: (s.learner.policy_params, ppo.normalizer(s.learner.obs_stats)))
 
 
+def _last_logged_wall(log_path: str) -> float:
+    """Training wall time so far, from the log (checkpoints written before it was recorded there)."""
+    import json
+
+    if not os.path.exists(log_path):
+        return 0.0
+    with open(log_path) as f:
+        lines = f.read().strip().splitlines()
+    return float(json.loads(lines[-1])["wall_s"]) if lines else 0.0
+
+
 def train_expert(args, env, episode_length) -> str:
     """Train with `--trainer` in chunks (checkpointed after each), log each chunk, save the policy; return its path."""
     import json
@@ -186,7 +197,7 @@ def train_expert(args, env, episode_length) -> str:
         # The checkpoint only needs the state's structure; running the trainer's initialisation would be wasted.
         saved, extra = checkpoint.load(ckpt, tr.saved(jax.eval_shape(tr.init, key)))
         state, done = tr.restore(saved, jax.random.fold_in(key, int(extra["chunks_done"]))), int(extra["chunks_done"])
-        t0 -= float(extra.get("wall_s", 0.0))
+        t0 -= float(extra["wall_s"]) if "wall_s" in extra else _last_logged_wall(log_path)
     else:
         state = tr.init(key)
     device = "CPU" if jax.devices()[0].platform == "cpu" else jax.devices()[0].device_kind
