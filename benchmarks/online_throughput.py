@@ -75,7 +75,7 @@ def main(argv=None):
     p.add_argument("--tiny", action="store_true", help="a seconds-long smoke run on the point mass")
     args = p.parse_args(argv)
     if args.tiny:
-        args.env, args.num_envs, args.seeds, args.hidden, args.batch_size = "pointmass", [4], [1, 2], [16], 32
+        args.env, args.num_envs, args.seeds, args.hidden, args.batch_size = "pointmass", [4], [2], [16], 32
         args.buffer_size, args.policy_steps, args.disc_steps, args.iterations, args.repeats = 1000, 4, 2, 2, 1
         args.episode_length, args.rollout_length = 20, 4
 

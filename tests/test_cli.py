@@ -154,18 +154,14 @@ def test_paper_grid_runs_resumes_per_configuration_and_reports(tmp_path, capsys)
     assert "| pointmass | 4 | bc | 2 |" in (rep / "results.md").read_text()
 
 
-def test_deferred_eval_matches_in_loop_eval_and_survives_resume(tmp_path, capsys):
-    flags = ["--env=pointmass"] + TINY + ALGO_FLAGS["onail"]
-    assert run("onail", "", flags + [f"--output-dir={tmp_path / 'loop'}"]) == 0
+def test_deferred_eval_cli_fills_every_evaluation_and_survives_resume(tmp_path, capsys):
+    # (that the returns equal in-loop evaluation is tested on make_train in test_offline)
     late = tmp_path / "late"
-    assert run("onail", "", flags + [f"--output-dir={late}", "--deferred-eval"]) == 0
+    assert run("onail", "", ["--env=pointmass", f"--output-dir={late}", "--deferred-eval"] + TINY
+               + ALGO_FLAGS["onail"]) == 0
     assert "evaluation points x 2 seeds in one rollout" in capsys.readouterr().out
-
-    def returns(path):
-        rows = [r.split(",") for r in (path / "metrics.csv").read_text().strip().splitlines()[1:]]
-        return np.array([[float(x) for x in r[5:8]] for r in rows])  # stochastic, deterministic, normalised
-
-    np.testing.assert_allclose(returns(late), returns(tmp_path / "loop"), rtol=1e-4, atol=1e-4)
+    rows = [r.split(",") for r in (late / "metrics.csv").read_text().strip().splitlines()[1:]]
+    assert len(rows) == 2 * 3 and np.all(np.isfinite([[float(x) for x in r[5:8]] for r in rows]))
     # The snapshots live in the checkpoint: resuming the finished run evaluates them again, to the same file.
     before = (late / "metrics.csv").read_text()
     assert run("onail", "", ["--resume", str(late)]) == 0

@@ -20,11 +20,12 @@ cfg = nj.TrainConfig(algorithm="onail", algo=nj.ONAILConfig(hidden=(16, 16), bat
                      iterations=2, eval_every=1, eval_episodes=2, episode_length=20)
 train = nj.make_train(cfg, ds, env)
 keys = jax.random.split(jax.random.key(0), 4)
-s4, m4 = sh.run_seeds(train, keys, num_devices=4)
 s1, m1 = sh.run_seeds(train, keys, num_devices=1)
-# the sharded run really is spread: its output leaves live on 4 devices before fetching
-out = jax.jit(jax.vmap(train))(sh.shard_seeds(keys, sh.seed_mesh(jax.devices())))
+# run_seeds(num_devices=4) before its fetch: the output leaves really live on 4 devices
+mesh = sh.seed_mesh(sh.choose_devices(4, 4))
+out = jax.jit(jax.vmap(train), out_shardings=sh.seed_sharding(mesh))(sh.shard_seeds(keys, mesh))
 n_dev = len(out[1].stochastic_return.sharding.device_set)
+s4, m4 = sh.to_host(out)
 print(json.dumps({"n_dev": n_dev,
                   "max_abs_diff": float(np.max(np.abs(m4.stochastic_return - m1.stochastic_return))),
                   "param_diff": float(max(np.max(np.abs(a - b)) for a, b in zip(jax.tree.leaves(s4.policy_params), jax.tree.leaves(s1.policy_params)))),
