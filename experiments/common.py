@@ -306,27 +306,39 @@ def drive(algorithm: str, args, argv, setup) -> int:
     if deferred:  # the policy and evaluation key of every evaluation point, [seeds, ...] each, on the host
         snap_params = jax.jit(jax.vmap(program.policy_params))
         chunk_key = jax.jit(jax.vmap(lambda c: jax.random.key_data(program.chunk_eval_key(c))))
+        # One file per evaluation point, written once: keeping them in the checkpoint would rewrite all of
+        # them after every evaluation (quadratic: 14 GB of writes for a paper-sized O-NAIL run).
+        snap_dir = os.path.join(out, "eval_snapshots")
+        snap_template = (jax.eval_shape(snap_params, carry_shape),
+                         jax.ShapeDtypeStruct((args.num_seeds, 2), np.uint32))
+
+        def write_snapshot(i, snap):
+            if is_main:
+                os.makedirs(snap_dir, exist_ok=True)
+                checkpoint.save(os.path.join(snap_dir, f"{i:05d}.msgpack"), snap)
     t0 = time.perf_counter()
     if args.resume:
         carry, extra = (checkpoint.load_orbax if orbax_ckpt else checkpoint.load)(ckpt_path, carry_shape)
         carry = sh.shard_seeds(carry, mesh)
         history = [exp.metrics_cls(**{k: np.asarray(v) for k, v in h.items()}) for h in extra["history"]]
-        snapshots = [(s["params"], np.asarray(s["key"])) for s in extra.get("snapshots", [])]
         done, prior_wall = int(extra["chunks_done"]), float(extra["wall_time_s"])
+        snapshots = [checkpoint.load(os.path.join(snap_dir, f"{i:05d}.msgpack"), snap_template)[0]
+                     for i in range(done + 1)] if deferred else []
         print(f"resuming from evaluation {done}/{program.num_chunks} in {out}")
     else:
         carry, m0 = init_c(keys, data)
         history, done, prior_wall = [sh.to_host(m0)], 0, 0.0
         snapshots = [(sh.to_host(snap_params(carry)), np.asarray(jax.vmap(
             lambda k: jax.random.key_data(program.init_eval_key(k)))(keys)))] if deferred else []
+        if deferred:
+            write_snapshot(0, snapshots[0])
 
     def save_checkpoint(n_done):
         host_carry = sh.to_host(carry)
         if not is_main:
             return
         extra = {"chunks_done": n_done, "wall_time_s": prior_wall + time.perf_counter() - t0,
-                 "history": [{k: np.asarray(v) for k, v in h._asdict().items()} for h in history],
-                 "snapshots": [{"params": p_, "key": k_} for p_, k_ in snapshots]}
+                 "history": [{k: np.asarray(v) for k, v in h._asdict().items()} for h in history]}
         if orbax_ckpt:
             checkpoint.save_orbax(ckpt_path, host_carry, extra, step=n_done)
         else:
@@ -347,6 +359,7 @@ def drive(algorithm: str, args, argv, setup) -> int:
                 history.append(m)
                 if deferred:
                     snapshots.append((sh.to_host(snap_params(carry)), k_eval))
+                    write_snapshot(i + 1, snapshots[-1])  # before the checkpoint that counts it
                 save_checkpoint(i + 1)
                 step = int(np.max(getattr(m, exp.x_field)))
                 loggers.log(m, step, {} if deferred else {"normalized_score/mean": float(np.nanmean(
@@ -375,6 +388,9 @@ def drive(algorithm: str, args, argv, setup) -> int:
     carry = sh.to_host(carry)
     if is_main:
         write_outputs(out, algorithm, env_name, ds, exp, carry, metrics, wall_s, compile_s, device)
+        if deferred:  # their returns are in metrics.csv and the final policy in policy.msgpack
+            import shutil
+            shutil.rmtree(snap_dir, ignore_errors=True)
     return 0
 
 

@@ -8,8 +8,8 @@ With --trainer=sac or --trainer=ppo an expert is trained with the project's SAC 
 (checkpointed after every chunk, so --resume continues it), its policy is saved, and demonstrations are rolled
 out. SAC is sample-efficient and trained the CPU experts; PPO with thousands of environments suits a GPU:
 
-    python -m experiments.make_experts --env=ant --trainer=ppo --env-steps=100000000 --num-envs=4096 \\
-        --unroll-length=10 --reward-scale=10 --eval-every=5000000 --output-dir=experts/
+    python -m experiments.make_experts --env=ant --trainer=ppo --env-steps=30000000 --num-envs=4096 \\
+        --unroll-length=20 --reward-scale=10 --eval-every=5000000 --output-dir=experts/
 --from-params skips training and rolls out a saved expert.
 """
 from __future__ import annotations

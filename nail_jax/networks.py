@@ -71,6 +71,12 @@ def policy_kl(policy: TanhGaussianPolicy, params_p, params_q, obs: Array) -> Arr
     return distributions.kl_divergence(*policy.apply(params_p, obs), *policy.apply(params_q, obs))
 
 
+def rl_policy(config, act_dim: int) -> TanhGaussianPolicy:
+    """The tanh-Gaussian policy that the RL trainers (SAC, PPO) train and experts are saved as, from any
+    config with `hidden` and `log_std_max`; `nail_jax.io.load_policy` rebuilds the same network."""
+    return TanhGaussianPolicy(act_dim, tuple(config.hidden), log_std_max=config.log_std_max)
+
+
 class QCritic(nn.Module):
     """Q(s, a): (obs [..., S], action [..., A]) -> [...]."""
 

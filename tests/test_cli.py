@@ -154,15 +154,31 @@ def test_paper_grid_runs_resumes_per_configuration_and_reports(tmp_path, capsys)
     assert "| pointmass | 4 | bc | 2 |" in (rep / "results.md").read_text()
 
 
-def test_deferred_eval_cli_fills_every_evaluation_and_survives_resume(tmp_path, capsys):
+def test_deferred_eval_cli_fills_every_evaluation_and_survives_resume(tmp_path, capsys, monkeypatch):
     # (that the returns equal in-loop evaluation is tested on make_train in test_offline)
+    import experiments.common as common
+
+    flags = ["--env=pointmass", "--deferred-eval"] + TINY + ALGO_FLAGS["onail"]
     late = tmp_path / "late"
-    assert run("onail", "", ["--env=pointmass", f"--output-dir={late}", "--deferred-eval"] + TINY
-               + ALGO_FLAGS["onail"]) == 0
+    assert run("onail", "", [f"--output-dir={late}"] + flags) == 0
     assert "evaluation points x 2 seeds in one rollout" in capsys.readouterr().out
     rows = [r.split(",") for r in (late / "metrics.csv").read_text().strip().splitlines()[1:]]
     assert len(rows) == 2 * 3 and np.all(np.isfinite([[float(x) for x in r[5:8]] for r in rows]))
-    # The snapshots live in the checkpoint: resuming the finished run evaluates them again, to the same file.
-    before = (late / "metrics.csv").read_text()
-    assert run("onail", "", ["--resume", str(late)]) == 0
-    assert (late / "metrics.csv").read_text() == before
+    assert not (late / "eval_snapshots").exists()  # removed once their returns are written
+
+    class StopAfterFirstChunk:  # as if SIGTERM arrived during the first chunk
+        signum = 15
+
+        def install(self):
+            return self
+
+        def restore(self):
+            pass
+
+    cut = tmp_path / "cut"
+    with monkeypatch.context() as m:
+        m.setattr(common, "_StopFlag", StopAfterFirstChunk)
+        assert run("onail", "", [f"--output-dir={cut}"] + flags) == 130
+    assert sorted(p.name for p in (cut / "eval_snapshots").iterdir()) == ["00000.msgpack", "00001.msgpack"]
+    assert run("onail", "", ["--resume", str(cut)]) == 0  # reads the saved snapshots back
+    assert (cut / "metrics.csv").read_text() == (late / "metrics.csv").read_text()

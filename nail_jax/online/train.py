@@ -23,6 +23,7 @@ import optax
 
 from nail_jax import data as data_lib
 from nail_jax import envs as envs_lib
+from nail_jax import networks
 from nail_jax.errors import ConfigError, describe
 from nail_jax.online import observations as obs_lib
 from nail_jax.online.reward_models import RewardModel, Samples, make_reward_model
@@ -158,7 +159,7 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
     data_lib.validate(demos, env.observation_size, env.action_size, "demonstrations", require_actions=needs_actions)
     d = expert_data(demos, env.action_size)
     obs_dim, act_dim = env.observation_size, env.action_size
-    policy = sac_lib.make_policy(config.sac, act_dim)
+    policy = networks.rl_policy(config.sac, act_dim)
     model = make_reward_model(config.algorithm, config.estimator, obs_model, policy, d.obs_mean, d.obs_std,
                               obs_dim, act_dim, config.disc_hidden, config.sac.gamma, config.disentangled,
                               config.gradient_penalty_weight)

@@ -124,7 +124,7 @@ def gae(reward: Array, value: Array, next_value: Array, terminated: Array, episo
 def make_ppo(config: PPOConfig, env) -> PPO:
     """PPO on `env` (any `nail_jax.envs` environment). Returns pure init / iteration functions."""
     obs_dim, act_dim = env.observation_size, env.action_size
-    policy = networks.TanhGaussianPolicy(act_dim, tuple(config.hidden), log_std_max=config.log_std_max)
+    policy = networks.rl_policy(config, act_dim)
     value = networks.MLP(tuple(config.value_hidden), 1)
     opt = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr))
     vec_reset, vec_step = make_vec_env(env, config.num_envs, config.episode_length)
@@ -163,7 +163,7 @@ def make_ppo(config: PPOConfig, env) -> PPO:
         v_loss = 0.5 * jnp.mean((v - target) ** 2)
         # Entropy of the squashed action a = tanh(u): H(u) + E[log(1 - tanh(u)^2)], the expectation from one
         # reparameterised sample. H(u) alone would reward ever wider u and push actions into saturation.
-        u_new = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+        _, u_new, _ = distributions.sample(key, mean, log_std)
         entropy = (jnp.mean(jnp.sum(log_std, -1)) + 0.5 * act_dim * (1.0 + math.log(2 * math.pi))
                    + jnp.mean(distributions.log_tanh_jacobian(u_new)))
         pi_loss = -jnp.mean(surrogate)
@@ -180,8 +180,8 @@ def make_ppo(config: PPOConfig, env) -> PPO:
         def step(vs, k):
             obs = vs.env_state.obs
             mean, log_std = policy.apply(ln.policy_params, norm.normalize(obs))
-            u = mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape)
-            vs, tr = vec_step(vs, jnp.tanh(u))
+            action, u, _ = distributions.sample(k, mean, log_std)
+            vs, tr = vec_step(vs, action)
             return vs, (tr, u, distributions.gaussian_log_prob(u, mean, log_std), vs.last_return)
 
         env, (tr, u, logp, last_ret) = jax.lax.scan(step, state.env, jax.random.split(k_roll, config.unroll_length))

@@ -65,11 +65,6 @@ class SAC(NamedTuple):
     update: Callable[[SACState, Any], tuple[SACState, dict]]
 
 
-def make_policy(config: SACConfig, act_dim: int) -> networks.TanhGaussianPolicy:
-    """The policy network `make_sac` trains (also what a reward needing log pi~ must evaluate)."""
-    return networks.TanhGaussianPolicy(act_dim, tuple(config.hidden), log_std_max=config.log_std_max)
-
-
 def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Array] | None = None,
              log_prior_fn: Callable[[Array, Array, Any], Array] | None = None) -> SAC:
     """SAC on `env`. `reward_fn(transition, aux)` replaces the environment reward; `log_prior_fn(obs, action,
@@ -78,7 +73,7 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
     `update`. The prior is only ever evaluated at actions of the current policy, never at old buffer actions.
     """
     obs_dim, act_dim = env.observation_size, env.action_size
-    policy = make_policy(config, act_dim)
+    policy = networks.rl_policy(config, act_dim)
     critic = networks.QCritic(tuple(config.hidden))
     pi_opt, q_opt, a_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr), optax.adam(config.alpha_lr)
     target_entropy = -float(act_dim) if config.target_entropy is None else config.target_entropy
