@@ -47,10 +47,22 @@ def peak_memory_bytes():
     return None if not stats else stats.get("peak_bytes_in_use")
 
 
+def program_memory_bytes(compiled):
+    """Device memory one compiled program needs (arguments + outputs + temporaries, less donated buffers):
+    unlike the process-wide peak, it belongs to this row alone."""
+    try:
+        m = compiled.memory_analysis()
+        return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+                   - m.alias_size_in_bytes)
+    except Exception:  # not every backend reports it
+        return None
+
+
 def make_fused(alg, d: DeviceData, seeds: int, iterations: int, precision: str = "float32", unroll: int = 1):
     """Compile the fused path (`iterations` iterations in one call, vmapped over `seeds`, the state donated),
     with the library's matmul precision and scan unroll options.
-    Returns (compile_s, run) where run() executes one call to completion and returns its seconds."""
+    Returns (compile_s, run, program_bytes) where run() executes one call to completion and returns its
+    seconds."""
     batch = alg.config.batch_size
 
     def run_iterations(state, key):
@@ -73,7 +85,7 @@ def make_fused(alg, d: DeviceData, seeds: int, iterations: int, precision: str =
         return time.perf_counter() - t
 
     run()  # warm-up
-    return compile_s, run
+    return compile_s, run, program_memory_bytes(compiled)
 
 
 def time_loop(name, alg_kwargs, d: DeviceData, seeds: int, steps: int, precision: str = "float32"):
@@ -138,15 +150,17 @@ def main(argv=None):
         atomic_write_json(args.out, results)
 
     print(f"device: {results['device']}, jax {jax.__version__}")
-    header = f"{'algorithm':<10} {'seeds':>6} {'mode':<24} {'seed-updates/s':>15} {'compile s':>10} {'peak MiB':>9}"
+    header = (f"{'algorithm':<10} {'seeds':>6} {'mode':<24} {'seed-updates/s':>15} {'compile s':>10} "
+              f"{'program MiB':>11} {'process peak MiB':>16}")
     print(header)
 
     def report(r):
         results["rows"].append(r)
         peak = "" if r["peak_bytes"] is None else f"{r['peak_bytes'] / 2**20:.0f}"
         comp = "" if r["compile_s"] is None else f"{r['compile_s']:.1f}"
-        print(f"{r['algorithm']:<10} {r['seeds']:>6} {r['mode']:<24} {r['rate']:>15,.0f} {comp:>10} {peak:>9}",
-              flush=True)
+        prog = "" if r.get("program_bytes") is None else f"{r['program_bytes'] / 2**20:.0f}"
+        print(f"{r['algorithm']:<10} {r['seeds']:>6} {r['mode']:<24} {r['rate']:>15,.0f} {comp:>10} {prog:>11} "
+              f"{peak:>16}", flush=True)
         save()
 
     for name in args.algorithms:
@@ -158,10 +172,10 @@ def main(argv=None):
             alg_kwargs.update(critic_steps=args.critic_steps, actor_steps=args.actor_steps)
         single_run = None
         for seeds in args.seeds:
-            compile_s, run = make_fused(alg, d, seeds, iterations, args.precision)
+            compile_s, run, mem = make_fused(alg, d, seeds, iterations, args.precision)
             steps = iterations * alg.steps_per_iteration
             rows = [dict(mode="fused", rate=steps * seeds / float(np.median([run() for _ in range(args.repeats)])),
-                         compile_s=compile_s)]
+                         compile_s=compile_s, program_bytes=mem)]
             if seeds == 1:
                 single_run = run
             if seeds <= args.loop_max_seeds:
@@ -178,11 +192,11 @@ def main(argv=None):
         seeds = max(args.seeds)
         variants = [(p_, 1) for p_ in args.variant_precisions] + [(args.precision, u) for u in args.variant_unrolls]
         for precision, unroll in variants:
-            compile_s, run = make_fused(alg, d, seeds, iterations, precision, unroll)
+            compile_s, run, mem = make_fused(alg, d, seeds, iterations, precision, unroll)
             steps = iterations * alg.steps_per_iteration
             rate = steps * seeds / float(np.median([run() for _ in range(args.repeats)]))
             report(dict(mode=f"fused precision={precision}" if unroll == 1 else f"fused unroll={unroll}",
-                        rate=rate, compile_s=compile_s, algorithm=name, seeds=seeds,
+                        rate=rate, compile_s=compile_s, program_bytes=mem, algorithm=name, seeds=seeds,
                         peak_bytes=peak_memory_bytes(), precision=precision, unroll=unroll))
     print(f"wrote {args.out}")
     return results

@@ -364,8 +364,9 @@ def drive(algorithm: str, args, argv, setup) -> int:
                 step = int(np.max(getattr(m, exp.x_field)))
                 loggers.log(m, step, {} if deferred else {"normalized_score/mean": float(np.nanmean(
                     normalized_score(m.stochastic_return, *references)))})
-                if deferred:
-                    bar.set_postfix(loss=f"{float(np.nanmean(m.actor_loss)):.3g}")
+                if deferred:  # no return yet: show the loss (BC's is its validation NLL)
+                    loss = getattr(m, "bc_val_nll", m.actor_loss) if np.all(np.isnan(m.actor_loss)) else m.actor_loss
+                    bar.set_postfix(loss=f"{float(np.nanmean(loss)):.3g}")
                 else:
                     bar.set_postfix(ret=f"{np.nanmean(m.stochastic_return):.1f}")
                 bar.update()

@@ -195,6 +195,11 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     args.extra = [a for a in args.extra if a != "--"]
     if not args.report_only:
+        # Configurations of one environment and method share their evaluation program (its shapes do not
+        # depend on the number of demos), so a persistent cache compiles it once.
+        import jax
+        jax.config.update("jax_compilation_cache_dir", os.path.join(args.out, ".jax_cache"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
         done = run_grid(args)
         print(f"{len(done)} configurations finished under {args.out}")
     if args.report or args.report_only:
