@@ -25,7 +25,7 @@ import numpy as np
 import nail_jax as nj
 from nail_jax.io import atomic_write_json
 from nail_jax.offline.train import DeviceData, run_iteration, sample_batch
-from nail_jax.precision import MATMUL_PRECISIONS, with_matmul_precision
+from nail_jax.precision import COMPUTE_DTYPES, MATMUL_PRECISIONS, with_matmul_precision
 
 
 def synthetic_data(n: int, obs_dim: int, act_dim: int, seed: int = 0) -> DeviceData:
@@ -35,8 +35,11 @@ def synthetic_data(n: int, obs_dim: int, act_dim: int, seed: int = 0) -> DeviceD
                       f(64, obs_dim), jnp.tanh(f(64, act_dim)))
 
 
-def algorithm(name: str, obs_dim: int, act_dim: int, hidden, batch: int, critic_steps: int, actor_steps: int):
+def algorithm(name: str, obs_dim: int, act_dim: int, hidden, batch: int, critic_steps: int, actor_steps: int,
+              compute_dtype: str = "float32"):
     kw = dict(hidden=tuple(hidden), batch_size=batch)
+    if name != "bc":
+        kw.update(compute_dtype=compute_dtype)
     if name == "onail":
         kw.update(critic_steps=critic_steps, actor_steps=actor_steps)
     return nj.make_algorithm(name, obs_dim, act_dim, **kw)
@@ -130,6 +133,8 @@ def main(argv=None):
                    help="matmul precision of the sweep (the library's default: float32)")
     p.add_argument("--variant-precisions", nargs="*", default=["tensorfloat32", "bfloat16"], choices=MATMUL_PRECISIONS,
                    help="extra fused ONAIL rows at the largest seed count, one per matmul precision")
+    p.add_argument("--variant-dtypes", nargs="*", default=["bfloat16"], choices=COMPUTE_DTYPES,
+                   help="extra fused ONAIL rows at the largest seed count, one per network compute dtype")
     p.add_argument("--variant-unrolls", type=int, nargs="*", default=[2, 4],
                    help="extra fused ONAIL rows at the largest seed count, one per scan unroll")
     p.add_argument("--out", default="benchmarks/results/offline_throughput.json")
@@ -140,6 +145,7 @@ def main(argv=None):
         args.critic_steps, args.actor_steps, args.fused_steps, args.loop_steps = 2, 4, 12, 3
         args.loop_max_seeds, args.sequential_max_seeds, args.repeats = 2, 2, 1
         args.variant_precisions, args.variant_unrolls = args.variant_precisions[:1], args.variant_unrolls[:1]
+        args.variant_dtypes = args.variant_dtypes[:1]
 
     d = synthetic_data(args.dataset_size, args.obs_dim, args.act_dim)
     device = jax.devices()[0]
@@ -190,14 +196,18 @@ def main(argv=None):
             continue
         # The "make it fast" knobs, each measured alone against the default row above.
         seeds = max(args.seeds)
-        variants = [(p_, 1) for p_ in args.variant_precisions] + [(args.precision, u) for u in args.variant_unrolls]
-        for precision, unroll in variants:
-            compile_s, run, mem = make_fused(alg, d, seeds, iterations, precision, unroll)
+        variants = ([(f"fused precision={p_}", p_, 1, "float32") for p_ in args.variant_precisions]
+                    + [(f"fused dtype={t}", "default", 1, t) for t in args.variant_dtypes]
+                    + [(f"fused unroll={u}", args.precision, u, "float32") for u in args.variant_unrolls])
+        for mode, precision, unroll, dtype in variants:
+            v_alg = alg if dtype == "float32" else algorithm(
+                name, args.obs_dim, args.act_dim, args.hidden, args.batch_size, args.critic_steps, args.actor_steps,
+                dtype)
+            compile_s, run, mem = make_fused(v_alg, d, seeds, iterations, precision, unroll)
             steps = iterations * alg.steps_per_iteration
             rate = steps * seeds / float(np.median([run() for _ in range(args.repeats)]))
-            report(dict(mode=f"fused precision={precision}" if unroll == 1 else f"fused unroll={unroll}",
-                        rate=rate, compile_s=compile_s, program_bytes=mem, algorithm=name, seeds=seeds,
-                        peak_bytes=peak_memory_bytes(), precision=precision, unroll=unroll))
+            report(dict(mode=mode, rate=rate, compile_s=compile_s, program_bytes=mem, algorithm=name, seeds=seeds,
+                        peak_bytes=peak_memory_bytes(), precision=precision, unroll=unroll, compute_dtype=dtype))
     print(f"wrote {args.out}")
     return results
 

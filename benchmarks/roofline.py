@@ -78,6 +78,9 @@ def time_fn(fn, *args, repeats: int = 5) -> float:
     return float(np.median(ts))
 
 
+BF16_INPUTS = "bf16 inputs"  # not a matmul precision: bfloat16 operands (the rate compute_dtype=bfloat16 can reach)
+
+
 def matmul_rates(n: int, seeds: int, batch: int, hidden: int, precisions) -> list[dict]:
     """Measured TFLOP/s of an n x n x n matmul and of the vmapped layer shape, per matmul precision.
     Ten matmuls are chained inside one jitted call so that launch overhead does not dominate."""
@@ -93,8 +96,11 @@ def matmul_rates(n: int, seeds: int, batch: int, hidden: int, precisions) -> lis
                 for _ in range(10):
                     a = jnp.matmul(a, b)
                 return a
-            fn = jax.jit(with_matmul_precision(chain, p))
-            s = time_fn(fn, a, b)
+            if p == BF16_INPUTS:  # bf16 arrays, as networks with compute_dtype="bfloat16" multiply
+                fn, args_ = jax.jit(chain), (a.astype(jnp.bfloat16), b.astype(jnp.bfloat16))
+            else:
+                fn, args_ = jax.jit(with_matmul_precision(chain, p)), (a, b)
+            s = time_fn(fn, *args_)
             rows.append({"shape": shape_name, "dims": [list(sa), list(sb)], "precision": p,
                          "tflops": flops / s / 1e12})
     return rows
@@ -124,7 +130,7 @@ def main(argv=None):
     fx = xla_flops(args.obs_dim, args.act_dim, args.hidden, args.batch_size)
     mix = (args.critic_steps * fl["critic_step"] + args.actor_steps * fl["actor_step"]) / (
         args.critic_steps + args.actor_steps)
-    precisions = ["float32", "tensorfloat32", "default", "bfloat16"]
+    precisions = ["float32", "tensorfloat32", "default", "bfloat16", BF16_INPUTS]
     rates = matmul_rates(args.matmul_size, args.seeds, args.batch_size, args.hidden[0], precisions)
     result = {"device": dev_name, "jax": jax.__version__, "args": vars(args), "analytic_flops": fl,
               "xla_flops": fx, "flops_per_update": mix, "matmul": rates, "achieved": []}
@@ -133,9 +139,9 @@ def main(argv=None):
     print(f"FLOPs per step (layer sizes / XLA cost analysis): critic {fl['critic_step'] / 1e6:.1f} M / "
           f"{fx.get('critic_step', float('nan')) / 1e6:.1f} M, actor {fl['actor_step'] / 1e6:.1f} M / "
           f"{fx.get('actor_step', float('nan')) / 1e6:.1f} M; iteration mix {mix / 1e6:.1f} M per update")
-    print(f"{'matmul shape':<14} {'precision':<10} {'TFLOP/s':>8}")
+    print(f"{'matmul shape':<14} {'precision':<13} {'TFLOP/s':>8}")
     for r in rates:
-        print(f"{r['shape']:<14} {r['precision']:<10} {r['tflops']:>8.1f}")
+        print(f"{r['shape']:<14} {r['precision']:<13} {r['tflops']:>8.1f}")
 
     if os.path.exists(args.throughput):
         with open(args.throughput) as f:
@@ -150,7 +156,7 @@ def main(argv=None):
             if row["algorithm"] != "onail" or not row["mode"].startswith("fused"):
                 continue
             tf = row["rate"] * mix / 1e12
-            prec = row.get("precision", "default")
+            prec = BF16_INPUTS if row.get("compute_dtype") == "bfloat16" else row.get("precision", "default")
             frac = tf / peak[prec] if prec in peak else float("nan")
             frac_layer = tf / layer[prec] if prec in layer else float("nan")
             result["achieved"].append({"seeds": row["seeds"], "mode": row["mode"], "rate": row["rate"],

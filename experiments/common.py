@@ -88,6 +88,8 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
         p.add_argument("--critic-lr", type=float, default=None, help="critic learning rate (paper default)")
         p.add_argument("--gradient-penalty", type=float, default=0.0, help="critic gradient-penalty weight")
         p.add_argument("--bc-max-steps", type=int, default=100_000, help="max BC warm-start steps (early stopping)")
+        p.add_argument("--compute-dtype", choices=list(nj.precision.COMPUTE_DTYPES), default="float32",
+                       help="dtype of the policy and critic activations; parameters and losses stay float32")
     else:
         p.add_argument("--lr", type=float, default=1e-4, help="BC learning rate")
         p.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay")
@@ -126,7 +128,7 @@ def make_config(algorithm: str, args, ds: nj.Dataset) -> nj.TrainConfig:
     else:
         bc_kwargs["max_steps"] = args.bc_max_steps
         overrides = dict(hidden=hidden, batch_size=args.batch_size, gamma=args.gamma,
-                         gradient_penalty_weight=args.gradient_penalty)
+                         gradient_penalty_weight=args.gradient_penalty, compute_dtype=args.compute_dtype)
         for flag, field in (("critic_steps", "critic_steps"), ("actor_steps", "actor_steps"),
                             ("actor_lr", "actor_lr"), ("critic_lr", "critic_lr")):
             if getattr(args, flag) is not None:

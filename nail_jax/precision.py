@@ -17,16 +17,30 @@ import functools
 from typing import Callable
 
 import jax
+import jax.numpy as jnp
 
 from nail_jax.errors import ConfigError, describe
 
 MATMUL_PRECISIONS = ("default", "float32", "tensorfloat32", "bfloat16")
+# The dtype networks compute in (activations and matmul inputs). "bfloat16" halves the memory traffic of
+# the activations and runs matmuls on bf16 tensor cores; parameters, gradients, optimiser states and every
+# loss term (log-probs, KL, the Donsker-Varadhan log-mean-exp) stay float32, since network outputs are cast
+# back to float32.
+COMPUTE_DTYPES = ("float32", "bfloat16")
 
 
 def check_matmul_precision(precision: str) -> None:
     if precision not in MATMUL_PRECISIONS:
         raise ConfigError(describe("matmul_precision", f"one of {list(MATMUL_PRECISIONS)}", repr(precision),
                                    "pass matmul_precision='float32'"))
+
+
+def network_dtype(compute_dtype: str):
+    """The flax `dtype` argument of a network computing in `compute_dtype` (None: float32, flax's default)."""
+    if compute_dtype not in COMPUTE_DTYPES:
+        raise ConfigError(describe("compute_dtype", f"one of {list(COMPUTE_DTYPES)}", repr(compute_dtype),
+                                   "pass compute_dtype='float32'"))
+    return None if compute_dtype == "float32" else jnp.bfloat16
 
 
 def with_matmul_precision(fn: Callable, precision: str) -> Callable:

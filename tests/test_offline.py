@@ -147,6 +147,34 @@ def test_vmapped_update_equals_loop():
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("algorithm", ["onail", "valuedice"])
+def test_bfloat16_compute_dtype_keeps_float32_state_and_tracks_float32_updates(algorithm):
+    """compute_dtype="bfloat16" rounds activations only: parameters, optimiser states and losses stay
+    float32, and a few updates from the same start move the parameters as float32 updates do (to bf16 accuracy)."""
+    kw = dict(critic_steps=2, actor_steps=2, **SMALL) if algorithm == "onail" else SMALL
+    runs = {}
+    for dtype in ("float32", "bfloat16"):
+        init, update = nj.make_update_fn(algorithm, 11, 3, compute_dtype=dtype, **kw)
+        state, update = init(jax.random.key(0)), jax.jit(update)
+        start = state
+        for i in range(6):  # critic and actor steps of both schedules
+            state, m = update(state, _batch(jax.random.key(i)), jax.random.key(100 + i))
+        assert all(x.dtype == jnp.float32 for x in jax.tree.leaves((state.policy_params, state.critic_params,
+                                                                    state.policy_opt_state)) if x.dtype != jnp.int32)
+        assert m["loss"].dtype == jnp.float32 and np.isfinite(float(m["loss"]))
+        runs[dtype] = (start, state)
+    (s32, e32), (s16, e16) = runs["float32"], runs["bfloat16"]
+    assert all(_leaves_equal(a, b) for a, b in [(s32.policy_params, s16.policy_params)])  # same start
+    params = lambda s: (s.policy_params, s.critic_params)
+    d32 = jax.tree.leaves(jax.tree.map(lambda a, b: a - b, params(e32), params(s32)))
+    d16 = jax.tree.leaves(jax.tree.map(lambda a, b: a - b, params(e16), params(s16)))
+    cos = sum(float(jnp.vdot(a, b)) for a, b in zip(d32, d16)) / np.sqrt(
+        sum(float(jnp.vdot(a, a)) for a in d32) * sum(float(jnp.vdot(b, b)) for b in d16))
+    assert cos > 0.9, cos
+    with pytest.raises(ConfigError, match="compute_dtype: expected one of"):
+        nj.make_update_fn(algorithm, 11, 3, compute_dtype="float16")
+
+
 def test_config_errors():
     with pytest.raises(ConfigError, match="algorithm: expected one of"):
         nj.make_update_fn("gail_offline", 3, 1)

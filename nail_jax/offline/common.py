@@ -13,6 +13,7 @@ from flax import struct
 
 from nail_jax import distributions, losses, networks
 from nail_jax.errors import ConfigError, describe
+from nail_jax.precision import network_dtype
 
 Array = jax.Array
 Metrics = dict
@@ -104,6 +105,8 @@ def check_config(config) -> None:
             raise ConfigError(describe("hidden", "a tuple of positive layer widths", v, "pass e.g. (256, 256)"))
         if f.name.endswith("_weight") and v < 0:
             raise ConfigError(describe(f.name, "a non-negative weight", v, f"pass {f.name}=0 to disable"))
+        if f.name == "compute_dtype":
+            network_dtype(v)  # raises, naming the choices
 
 
 def make_config(config_cls, overrides: dict):
@@ -226,7 +229,8 @@ def hidden_tuple(hidden: Sequence[int]) -> tuple[int, ...]:
 
 def actor_critic(config, act_dim: int):
     """The policy, Q critic and their Adam optimisers that ONAIL and ValueDice share (config fields
-    `hidden`, `actor_lr`, `critic_lr`)."""
+    `hidden`, `actor_lr`, `critic_lr`, `compute_dtype`)."""
     hidden = hidden_tuple(config.hidden)
-    return (networks.TanhGaussianPolicy(act_dim, hidden), networks.QCritic(hidden),
+    dtype = network_dtype(config.compute_dtype)
+    return (networks.TanhGaussianPolicy(act_dim, hidden, dtype=dtype), networks.QCritic(hidden, dtype=dtype),
             optax.adam(config.actor_lr), optax.adam(config.critic_lr))

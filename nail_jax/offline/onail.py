@@ -25,6 +25,7 @@ class ONAILConfig:
     kl: str = "analytic"  # KL(pi || pi~) of the actor loss: "analytic" (pre-tanh Gaussians) or "sampled"
     gradient_penalty_weight: float = 0.0  # the paper found no benefit; available for experiments
     orthogonal_weight: float = 0.0
+    compute_dtype: str = "float32"  # of the policy and critic networks: "float32" or "bfloat16" (nail_jax.precision)
 
 
 def make_algorithm(config: ONAILConfig, obs_dim: int, act_dim: int) -> Algorithm:

@@ -24,6 +24,7 @@ class ValueDiceConfig:
     actor_steps: int = 1  # N_pi
     gradient_penalty_weight: float = 0.0
     orthogonal_weight: float = 0.0
+    compute_dtype: str = "float32"  # of the policy and critic networks: "float32" or "bfloat16" (nail_jax.precision)
 
 
 def make_algorithm(config: ValueDiceConfig, obs_dim: int, act_dim: int) -> Algorithm:
