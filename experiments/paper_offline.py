@@ -124,6 +124,31 @@ def _curves(run_dir: str):
     return m["x"], m["values"]
 
 
+def verdict(a: tuple[float, float], b: tuple[float, float]) -> str:
+    """'wins' / 'loses' when the 95% intervals (mean, half-width) of a and b do not overlap, else 'ties'."""
+    if a[0] - a[1] > b[0] + b[1]:
+        return "wins"
+    if a[0] + a[1] < b[0] - b[1]:
+        return "loses"
+    return "ties"
+
+
+def comparison_table(rows: list[dict]) -> list[str]:
+    """Markdown rows: per env and number of demos, O-NAIL's final normalised score against BC, ValueDice
+    and O-NAIL with few updates (N_pi / N_Q = 1 / 5), judged by non-overlapping 95% intervals."""
+    score = {(r["env"], r["num_demos"], r["algorithm"] + ("-few" if r["variant"] == "few-updates" else "")):
+             (r["normalized_score"], r["normalized_score_ci95"]) for r in rows}
+    others = (("bc", "BC"), ("valuedice", "ValueDice"), ("onail-few", "O-NAIL 1/5 updates"))
+    lines = ["| env | demos | O-NAIL vs " + " | O-NAIL vs ".join(n for _, n in others) + " |",
+             "|---|---|" + "---|" * len(others)]
+    for env, k in sorted({(e, k) for e, k, m in score if m == "onail"}):
+        o = score[(env, k, "onail")]
+        cells = [f"{verdict(o, score[(env, k, m)])} ({o[0]:.2f} vs {score[(env, k, m)][0]:.2f})"
+                 if (env, k, m) in score else "not run" for m, _ in others]
+        lines.append(f"| {env} | {k} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def report(root: str, out: str) -> None:
     """docs/results-style outputs: one Figure-1-like PNG per environment, results.json / results.csv, and
     a markdown table of final normalised scores with wall times."""
@@ -163,6 +188,7 @@ def report(root: str, out: str) -> None:
         lines.append(f"| {r['env']} | {r['num_demos']} | {meth} | {r['num_seeds']} | {r['normalized_score']:.3f} ± "
                      f"{r['normalized_score_ci95']:.3f} | {r['wall_time_s']:.0f} s / {r['compile_time_s']:.0f} s | "
                      f"{r['device']} |")
+    lines += ["", *comparison_table(table)]
     nio.atomic_write_text(os.path.join(out, "results.md"), "\n".join(lines) + "\n")
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=[k for k in table[0] if k != "command"], extrasaction="ignore")

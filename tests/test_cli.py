@@ -154,6 +154,17 @@ def test_paper_grid_runs_resumes_per_configuration_and_reports(tmp_path, capsys)
     assert "| pointmass | 4 | bc | 2 |" in (rep / "results.md").read_text()
 
 
+def test_paper_comparison_judges_by_non_overlapping_intervals():
+    from experiments.paper_offline import comparison_table, verdict
+
+    assert verdict((0.9, 0.05), (0.7, 0.1)) == "wins" and verdict((0.7, 0.1), (0.9, 0.05)) == "loses"
+    assert verdict((0.8, 0.1), (0.75, 0.1)) == "ties"
+    row = lambda m, v, sc: {"env": "hopper", "num_demos": 4, "algorithm": m, "variant": v,
+                            "normalized_score": sc, "normalized_score_ci95": 0.02}
+    lines = comparison_table([row("onail", "paper", 0.9), row("bc", "paper", 0.5), row("onail", "few-updates", 0.95)])
+    assert lines[2] == "| hopper | 4 | wins (0.90 vs 0.50) | not run | loses (0.90 vs 0.95) |"
+
+
 def test_deferred_eval_cli_fills_every_evaluation_and_survives_resume(tmp_path, capsys, monkeypatch):
     # (that the returns equal in-loop evaluation is tested on make_train in test_offline)
     import experiments.common as common
