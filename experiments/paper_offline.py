@@ -39,7 +39,9 @@ DEMOS = (1, 4, 16, 50)
 # Per preset and method: the CLI flags beyond env / demos / seeds.
 PRESETS = {
     "paper": {
-        "bc": [],
+        # The figures show BC as the 95% band of its final returns, so 5 evaluation points suffice (not 21):
+        # on a CPU the deferred rollout of 21 points x 10 seeds x 10 episodes alone takes about 15 min.
+        "bc": ["--eval-every=50"],
         "valuedice": [],
         "onail": [],
         "onail-few-updates": ["--critic-steps=5", "--actor-steps=1", "--iterations=200000", "--eval-every=2000"],
