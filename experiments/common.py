@@ -50,6 +50,10 @@ def add_shared_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--matmul-precision", choices=list(nj.precision.MATMUL_PRECISIONS), default="float32",
                    help="matmul input precision; parameters stay float32. Default float32 (exact); tensorfloat32 "
                         "doubles O-NAIL's GPU throughput (see README, Benchmarks); 'default' is the backend's choice")
+    p.add_argument("--deferred-eval", action="store_true",
+                   help="roll out every evaluation point's policy in one batch after training (same returns; "
+                        "on a GPU much faster, since MJX rollouts are latency-bound); the progress bar then shows "
+                        "the loss")
     p.add_argument("--output-dir", default=None, help="run folder (default runs/<algorithm>-<env>)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run in --output-dir")
     p.add_argument("--checkpoint-format", choices=["msgpack", "orbax"], default="msgpack",
@@ -97,10 +101,6 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--init-states", choices=["all", "first"], default="all",
                    help="s0 of the critic: all expert states (O-NAIL) or the first state of each trajectory")
     p.add_argument("--scan-unroll", type=int, default=1, help="gradient steps per lax.scan loop trip")
-    p.add_argument("--deferred-eval", action="store_true",
-                   help="roll out every evaluation point's policy in one batch after training (same returns; "
-                        "on a GPU much faster, since MJX rollouts are latency-bound); the progress bar then shows "
-                        "the loss")
     return p
 
 
@@ -366,9 +366,8 @@ def drive(algorithm: str, args, argv, setup) -> int:
                 step = int(np.max(getattr(m, exp.x_field)))
                 loggers.log(m, step, {} if deferred else {"normalized_score/mean": float(np.nanmean(
                     normalized_score(m.stochastic_return, *references)))})
-                if deferred:  # no return yet: show the loss (BC's is its validation NLL)
-                    loss = getattr(m, "bc_val_nll", m.actor_loss) if np.all(np.isnan(m.actor_loss)) else m.actor_loss
-                    bar.set_postfix(loss=f"{float(np.nanmean(loss)):.3g}")
+                if deferred:  # no return yet: show a loss
+                    bar.set_postfix(**progress_loss(m))
                 else:
                     bar.set_postfix(ret=f"{np.nanmean(m.stochastic_return):.1f}")
                 bar.update()
@@ -397,6 +396,16 @@ def drive(algorithm: str, args, argv, setup) -> int:
     return 0
 
 
+def progress_loss(m) -> dict:
+    """The first finite loss among the metrics' fields, for the progress bar while returns are deferred:
+    the actor loss (O-NAIL, ValueDice), BC's validation NLL, or the discriminator objective (online)."""
+    for field in ("actor_loss", "bc_val_nll", "disc_loss_after"):
+        v = np.asarray(getattr(m, field, np.nan))
+        if not np.all(np.isnan(v)):
+            return {field: f"{float(np.nanmean(v)):.3g}"}
+    return {}
+
+
 def evaluate_snapshots(program, snapshots, history, mesh):
     """Fill the returns of every evaluation point (NaN under `deferred_eval`) from one batched rollout of all
     their policies: [seeds, evals] environments at once."""
@@ -406,7 +415,9 @@ def evaluate_snapshots(program, snapshots, history, mesh):
     params = sh.shard_seeds(jax.tree.map(stack, *[p for p, _ in snapshots]), mesh)
     keys = sh.shard_seeds(jax.random.wrap_key_data(stack(*[k for _, k in snapshots])), mesh)
     t = time.perf_counter()
-    compiled = jax.jit(jax.vmap(program.evaluate_deferred)).lower(params, keys).compile()
+    from nail_jax.deferred import evaluate_points
+
+    compiled = jax.jit(jax.vmap(lambda p, k: evaluate_points(program, p, k))).lower(params, keys).compile()
     compile_s = time.perf_counter() - t
     t = time.perf_counter()
     r_s, r_d = (np.asarray(x) for x in compiled(params, keys))

@@ -69,7 +69,7 @@ def make_config(algorithm: str, args, env_name: str, ds) -> online.OnlineConfig:
         disc_steps=args.disc_steps, disc_batch_size=args.batch_size, disc_lr=args.disc_lr,
         disc_hidden=tuple(args.hidden), gradient_penalty_weight=args.gradient_penalty, policy_steps=args.policy_steps,
         sac=sac, eval_every=eval_every, eval_episodes=args.eval_episodes, episode_length=int(episode_length),
-        matmul_precision=args.matmul_precision)
+        matmul_precision=args.matmul_precision, deferred_eval=args.deferred_eval)
 
 
 def setup(algorithm: str, args) -> Experiment:

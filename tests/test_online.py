@@ -2,6 +2,7 @@
 that must improve both the discriminator objective and the imitation return, vmap = loop over seeds,
 true terminal observations in the replay buffer, state-only imitation without expert actions, and the CLI
 with reward transfer."""
+import dataclasses
 import json
 
 import jax
@@ -110,6 +111,17 @@ def test_vmapped_seeds_equal_seeds_run_alone(pointmass):
     np.testing.assert_allclose(m1.stochastic_return, m.stochastic_return[1], rtol=1e-4, atol=1e-3)
 
 
+def test_deferred_evaluation_gives_the_in_loop_returns(pointmass):
+    env, demos = pointmass
+    cfg = tiny_config("airl", iterations=2, eval_every=1, policy_steps=10)
+    _, m = jax.jit(online.make_train(cfg, env, demos))(jax.random.key(5))
+    _, m_late = jax.jit(online.make_train(dataclasses.replace(cfg, deferred_eval=True), env, demos))(jax.random.key(5))
+    assert m.stochastic_return.shape == m_late.stochastic_return.shape == (3,)
+    np.testing.assert_allclose(m_late.stochastic_return, m.stochastic_return, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(m_late.deterministic_return, m.deterministic_return, rtol=1e-4, atol=1e-3)
+    np.testing.assert_array_equal(m_late.env_steps, m.env_steps)
+
+
 @pytest.mark.parametrize("kw", [
     dict(algorithm="nail", estimator="kliep", observation="state_transition", gradient_penalty_weight=1.0),
     dict(algorithm="airl", disentangled=True),
@@ -163,14 +175,15 @@ def test_online_cli_writes_outputs_with_reward_transfer(tmp_path):
     rc = main("airl", "", ["--env=pointmass", "--num-seeds=2", "--env-steps=4000", "--num-envs=8",
                            "--rollout-length=25", "--policy-steps=50", "--disc-steps=10", "--hidden", "32", "32",
                            "--batch-size=64", "--buffer-size=5000", "--eval-every=10", "--eval-episodes=4",
-                           f"--output-dir={out}", "--transfer", "--disentangled"])
-    assert rc == 0
+                           f"--output-dir={out}", "--transfer", "--disentangled", "--deferred-eval"])
+    assert rc == 0  # (deferred evaluation here; the in-loop path is what the offline CLI tests run)
     for f in ("config.json", "metrics.csv", "curve.png", "summary.json", "policy.msgpack"):
         assert (out / f).stat().st_size > 0
     s = json.loads((out / "summary.json").read_text())
     assert s["env_steps"] == 200 * 21 and s["env_steps_per_s"] > 0 and s["gradient_updates_per_s"] > 0
     assert len(s["transfer"]["per_seed_final_return"]) == 2
     assert np.all(np.isfinite(s["transfer"]["per_seed_final_return"]))
+    assert np.all(np.isfinite(s["per_seed_final_return"])) and not (out / "eval_snapshots").exists()
     header = (out / "metrics.csv").read_text().splitlines()[0]
     assert header.startswith("algorithm,env,seed,eval_index,env_steps,gradient_steps,return_stochastic")
     act = nj.io.load_policy(str(out / "policy.msgpack"), seed_index=0)

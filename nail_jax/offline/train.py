@@ -15,6 +15,7 @@ import jax.numpy as jnp
 
 from nail_jax import data as data_lib
 from nail_jax import envs as envs_lib
+from nail_jax.deferred import run_chunks
 from nail_jax.errors import ConfigError, describe
 from nail_jax.precision import check_matmul_precision, with_matmul_precision
 from nail_jax.offline import bc
@@ -120,10 +121,6 @@ class TrainProgram(NamedTuple):
     def policy_params(self, carry: Carry):
         return carry.state.best_params if self.config.algorithm == "bc" else carry.state.policy_params
 
-    def evaluate_deferred(self, params, keys: Array) -> tuple[Array, Array]:
-        """Returns of the policies of E evaluation points (params and keys with a leading axis [E, ...]) in one
-        batched rollout; with `deferred_eval` these fill the NaN returns of the metrics. Returns two [E] arrays."""
-        return jax.vmap(self.evaluate)(params, keys)
 
 
 def prepare_data(config: TrainConfig, dataset: data_lib.Dataset) -> tuple[DeviceData, data_lib.Normalizer]:
@@ -292,25 +289,12 @@ def make_train(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Call
     """
     program = make_program(config, dataset, env)
 
+    deferred = config.deferred_eval and env is not None
+
     def train(key: Array):
         carry, m0 = program.init(key, program.data)
-        params0 = program.policy_params(carry)
-
-        deferred = config.deferred_eval and env is not None
-        stack = lambda first, rest: jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
-
-        def chunk(c, _):
-            k_eval = program.chunk_eval_key(c)
-            c, m = program.chunk(c, program.data)
-            return c, (m, (program.policy_params(c), k_eval) if deferred else None)
-
-        carry, (ms, snaps) = jax.lax.scan(chunk, carry, None, length=program.num_chunks)
-        all_m = stack(m0, ms)
-        if deferred:
-            params, keys = stack((params0, program.init_eval_key(key)), snaps)
-            r_s, r_d = program.evaluate_deferred(params, keys)
-            all_m = all_m._replace(stochastic_return=r_s, deterministic_return=r_d)
-        return carry.state, all_m
+        carry, metrics = run_chunks(program, key, carry, m0, deferred)
+        return carry.state, metrics
 
     train.program = program
     return train

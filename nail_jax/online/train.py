@@ -24,6 +24,7 @@ import optax
 from nail_jax import data as data_lib
 from nail_jax import envs as envs_lib
 from nail_jax import networks
+from nail_jax.deferred import run_chunks
 from nail_jax.errors import ConfigError, describe
 from nail_jax.online import observations as obs_lib
 from nail_jax.online.reward_models import RewardModel, Samples, make_reward_model
@@ -57,6 +58,8 @@ class OnlineConfig:
     eval_episodes: int = 10
     episode_length: int = 1000
     matmul_precision: str = "float32"  # see nail_jax.precision
+    # Evaluate every evaluation point after training, in one batched rollout (same returns; nail_jax.deferred).
+    deferred_eval: bool = False
 
     @property
     def env_steps_per_iteration(self) -> int:
@@ -139,6 +142,9 @@ class OnlineProgram(NamedTuple):
     config: OnlineConfig
     reward_model: RewardModel
     iteration: Callable  # (carry, data) -> (carry, stats): one iteration without evaluation (benchmarks)
+    evaluate: Callable  # (policy params, key) -> (stochastic, deterministic) return
+    init_eval_key: Callable  # the evaluation key `init(key)` uses
+    chunk_eval_key: Callable  # the evaluation key `chunk(carry)` uses
 
     def policy_params(self, carry: OnlineCarry):
         return carry.sac.policy_params
@@ -228,7 +234,7 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
         return OnlineCarry(s, disc_params, disc_state, pi_tilde, k_next), stats
 
     def metrics(carry: OnlineCarry, key, stats=None):
-        r_s, r_d = evaluate(carry.sac.policy_params, key)
+        r_s, r_d = (nan, nan) if config.deferred_eval else evaluate(carry.sac.policy_params, key)
         stats = (nan,) * 9 if stats is None else stats
         iterations_done = (carry.sac.env_steps - config.warmup_steps * sac_cfg.num_envs) // config.env_steps_per_iteration
         return OnlineMetrics(carry.sac.env_steps, iterations_done * config.policy_steps, r_s, r_d, *stats)
@@ -253,15 +259,18 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
 
     init = with_matmul_precision(init, config.matmul_precision)
     chunk = with_matmul_precision(chunk, config.matmul_precision)
+    # The keys the evaluations inside init / chunk draw (their splits above), for deferred evaluation.
+    init_eval_key = lambda key: jax.random.split(key, 4)[2]
+    chunk_eval_key = lambda carry: jax.random.split(carry.key)[0]
     return OnlineProgram(init, chunk, config.iterations // config.eval_every, d, identity, sac, config, model,
-                         with_matmul_precision(iteration, config.matmul_precision))
+                         with_matmul_precision(iteration, config.matmul_precision),
+                         with_matmul_precision(evaluate, config.matmul_precision), init_eval_key, chunk_eval_key)
 
 
 def _fuse(program: OnlineProgram) -> Callable:
     def run(key, frozen=None):
         carry, m0 = program.init(key, program.data, frozen)
-        carry, ms = jax.lax.scan(lambda c, _: program.chunk(c, program.data), carry, None, length=program.num_chunks)
-        return carry, jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), m0, ms)
+        return run_chunks(program, key, carry, m0, program.config.deferred_eval)
 
     return run
 
