@@ -1,6 +1,6 @@
 """The paper's offline experiment: BC vs ValueDice vs O-NAIL on ant, hopper, walker2d and halfcheetah from
 1, 4, 16 and 50 demonstrations, 10 seeds each (vmapped in one call per configuration), plus the "many
-updates" ablation of O-NAIL (N_pi / N_Q = 1 / 5 against the paper's 10000 / 1000).
+updates" ablation of O-NAIL (N_pi / N_Q = 1 / 5 against the paper's 10000 / 1000), by default at 50 demos.
 
     python -m experiments.paper_offline --out runs/paper                     # the whole grid (GPU)
     python -m experiments.paper_offline --out runs/paper --time-budget-s 1500  # as much as fits in 25 min
@@ -58,13 +58,14 @@ PRESETS = {
 }
 
 
-def configurations(methods, envs, demos, ablation: bool):
-    """(name, cli_module, env, num_demos, variant) of every configuration, in running order."""
+def configurations(methods, envs, demos, ablation_demos):
+    """(name, cli_module, env, num_demos, variant) of every configuration, in running order; the O-NAIL
+    few-updates ablation runs at the numbers of demos in `ablation_demos`."""
     for env in envs:
         for k in demos:
             for m in methods:
                 yield f"{m}-{env}-{k}demos", m, env, k, m
-            if ablation and "onail" in methods:
+            if k in ablation_demos and "onail" in methods:
                 yield f"onail-{env}-{k}demos-few-updates", "onail", env, k, "onail-few-updates"
 
 
@@ -73,7 +74,8 @@ def run_grid(args) -> list[dict]:
 
     done = []
     t_start = time.perf_counter()
-    for name, module, env, k, variant in configurations(args.methods, args.envs, args.num_demos, args.ablation):
+    ablation_demos = args.ablation_demos if args.ablation else []
+    for name, module, env, k, variant in configurations(args.methods, args.envs, args.num_demos, ablation_demos):
         if env != "pointmass" and not os.path.exists(nj.data.bundled_path(env)):
             print(f"skip {name}: no bundled demonstrations for {env!r} (train them with "
                   f"python -m experiments.make_experts --env={env} --trainer=sac)", file=sys.stderr)
@@ -212,6 +214,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-ablation", dest="ablation", action="store_false",
                    help="skip the O-NAIL N_pi/N_Q = 1/5 ablation")
+    p.add_argument("--ablation-demos", type=int, nargs="+", default=[max(DEMOS)],
+                   help="numbers of demos at which the ablation runs (default: 50 only; it costs as much as "
+                        "a ValueDice configuration)")
     p.add_argument("--preset", choices=sorted(PRESETS), default="paper")
     p.add_argument("--no-deferred-eval", dest="deferred_eval", action="store_false",
                    help="evaluate inside the training loop (default: every evaluation point after training, in "

@@ -155,7 +155,10 @@ def test_paper_grid_runs_resumes_per_configuration_and_reports(tmp_path, capsys)
 
 
 def test_paper_comparison_judges_by_non_overlapping_intervals():
-    from experiments.paper_offline import comparison_table, verdict
+    from experiments.paper_offline import comparison_table, configurations, verdict
+
+    names = [c[0] for c in configurations(["bc", "valuedice", "onail"], ["hopper"], [1, 4, 16, 50], [50])]
+    assert len(names) == 13 and [n for n in names if "few-updates" in n] == ["onail-hopper-50demos-few-updates"]
 
     assert verdict((0.9, 0.05), (0.7, 0.1)) == "wins" and verdict((0.7, 0.1), (0.9, 0.05)) == "loses"
     assert verdict((0.8, 0.1), (0.75, 0.1)) == "ties"
