@@ -406,22 +406,44 @@ def progress_loss(m) -> dict:
     return {}
 
 
-def evaluate_snapshots(program, snapshots, history, mesh):
-    """Fill the returns of every evaluation point (NaN under `deferred_eval`) from one batched rollout of all
-    their policies: [seeds, evals] environments at once."""
-    from nail_jax import sharding as sh
+# On a CPU, at most this many environments per deferred rollout: one rollout of every point at once (2,100
+# hopper environments for 21 points x 10 seeds x 10 episodes) ran for half an hour on 2 cores and then hung
+# in XLA's CPU runtime; batches of points bound the program and show progress. A GPU takes them all at once.
+CPU_DEFERRED_EVAL_ENVS = 400
 
-    stack = lambda *xs: np.stack(xs, axis=1)  # [seeds, evals, ...]
-    params = sh.shard_seeds(jax.tree.map(stack, *[p for p, _ in snapshots]), mesh)
-    keys = sh.shard_seeds(jax.random.wrap_key_data(stack(*[k for _, k in snapshots])), mesh)
-    t = time.perf_counter()
+
+def evaluate_snapshots(program, snapshots, history, mesh):
+    """Fill the returns of every evaluation point (NaN under `deferred_eval`) from batched rollouts of their
+    policies: [seeds, points] environments at once (on a CPU, groups of points of at most
+    CPU_DEFERRED_EVAL_ENVS environments, all run by one compiled program)."""
+    from nail_jax import sharding as sh
     from nail_jax.deferred import evaluate_points
 
-    compiled = jax.jit(jax.vmap(lambda p, k: evaluate_points(program, p, k))).lower(params, keys).compile()
+    E, S = len(snapshots), np.asarray(snapshots[0][1]).shape[0]
+    per_point = S * program.config.eval_episodes
+    group = E if jax.devices()[0].platform != "cpu" else max(1, min(E, CPU_DEFERRED_EVAL_ENVS // per_point))
+    n_groups = -(-E // group)
+    padded = snapshots + [snapshots[-1]] * (n_groups * group - E)  # the last group is padded with repeats
+    stack = lambda *xs: np.stack(xs, axis=1)  # [seeds, points, ...]
+
+    def group_args(g):
+        part = padded[g * group:(g + 1) * group]
+        return (sh.shard_seeds(jax.tree.map(stack, *[p for p, _ in part]), mesh),
+                sh.shard_seeds(jax.random.wrap_key_data(stack(*[k for _, k in part])), mesh))
+
+    t = time.perf_counter()
+    compiled = jax.jit(jax.vmap(lambda p, k: evaluate_points(program, p, k))).lower(*group_args(0)).compile()
     compile_s = time.perf_counter() - t
     t = time.perf_counter()
-    r_s, r_d = (np.asarray(x) for x in compiled(params, keys))
-    print(f"evaluated {r_s.shape[1]} evaluation points x {r_s.shape[0]} seeds in one rollout: "
+    outs = []
+    for g in range(n_groups):
+        outs.append([np.asarray(x) for x in compiled(*group_args(g))])
+        if n_groups > 1:
+            print(f"  evaluation points {g * group + 1}-{min(E, (g + 1) * group)} of {E} done "
+                  f"({time.perf_counter() - t:.0f} s)", flush=True)
+    r_s, r_d = (np.concatenate([o[i] for o in outs], axis=1)[:, :E] for i in (0, 1))
+    where = "one rollout" if n_groups == 1 else f"{n_groups} rollouts of {group} points"
+    print(f"evaluated {E} evaluation points x {S} seeds in {where}: "
           f"{time.perf_counter() - t:.1f} s + compile {compile_s:.1f} s")
     return [h._replace(stochastic_return=r_s[:, e], deterministic_return=r_d[:, e])
             for e, h in enumerate(history)], compile_s

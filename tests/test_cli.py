@@ -194,5 +194,7 @@ def test_deferred_eval_cli_fills_every_evaluation_and_survives_resume(tmp_path, 
         m.setattr(common, "_StopFlag", StopAfterFirstChunk)
         assert run("onail", "", [f"--output-dir={cut}"] + flags) == 130
     assert sorted(p.name for p in (cut / "eval_snapshots").iterdir()) == ["00000.msgpack", "00001.msgpack"]
+    monkeypatch.setattr(common, "CPU_DEFERRED_EVAL_ENVS", 4)  # one point (2 seeds x 2 episodes) per rollout
     assert run("onail", "", ["--resume", str(cut)]) == 0  # reads the saved snapshots back
+    assert "in 3 rollouts of 1 points" in capsys.readouterr().out
     assert (cut / "metrics.csv").read_text() == (late / "metrics.csv").read_text()
