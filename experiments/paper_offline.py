@@ -231,9 +231,19 @@ def main(argv=None) -> int:
         # Configurations of one environment and method share their evaluation program (its shapes do not
         # depend on the number of demos), so a persistent cache compiles it once.
         import jax
+        from jax.experimental.compilation_cache import compilation_cache
+
+        saved = {k: getattr(jax.config, k) for k in ("jax_compilation_cache_dir",
+                                                     "jax_persistent_cache_min_compile_time_secs")}
         jax.config.update("jax_compilation_cache_dir", os.path.join(args.out, ".jax_cache"))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
-        done = run_grid(args)
+        compilation_cache.reset_cache()  # (re)initialised with this directory at the next compile
+        try:
+            done = run_grid(args)
+        finally:  # main() may run inside another program (the tests): leave its JAX config as it was
+            for k, v in saved.items():
+                jax.config.update(k, v)
+            compilation_cache.reset_cache()
         print(f"{len(done)} configurations finished under {args.out}")
     if args.report or args.report_only:
         report(args.out, args.report or os.path.join(args.out, "report"))
