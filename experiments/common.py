@@ -311,20 +311,21 @@ def drive(algorithm: str, args, argv, setup) -> int:
         # One file per evaluation point, written once: keeping them in the checkpoint would rewrite all of
         # them after every evaluation (quadratic: 14 GB of writes for a paper-sized O-NAIL run).
         snap_dir = os.path.join(out, "eval_snapshots")
+        snap_path = lambda i: os.path.join(snap_dir, f"{i:05d}.msgpack")
         snap_template = (jax.eval_shape(snap_params, carry_shape),
                          jax.ShapeDtypeStruct((args.num_seeds, 2), np.uint32))
 
         def write_snapshot(i, snap):
             if is_main:
                 os.makedirs(snap_dir, exist_ok=True)
-                checkpoint.save(os.path.join(snap_dir, f"{i:05d}.msgpack"), snap)
+                checkpoint.save(snap_path(i), snap)
     t0 = time.perf_counter()
     if args.resume:
         carry, extra = (checkpoint.load_orbax if orbax_ckpt else checkpoint.load)(ckpt_path, carry_shape)
         carry = sh.shard_seeds(carry, mesh)
         history = [exp.metrics_cls(**{k: np.asarray(v) for k, v in h.items()}) for h in extra["history"]]
         done, prior_wall = int(extra["chunks_done"]), float(extra["wall_time_s"])
-        snapshots = [checkpoint.load(os.path.join(snap_dir, f"{i:05d}.msgpack"), snap_template)[0]
+        snapshots = [checkpoint.load(snap_path(i), snap_template)[0]
                      for i in range(done + 1)] if deferred else []
         print(f"resuming from evaluation {done}/{program.num_chunks} in {out}")
     else:

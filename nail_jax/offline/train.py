@@ -122,7 +122,6 @@ class TrainProgram(NamedTuple):
         return carry.state.best_params if self.config.algorithm == "bc" else carry.state.policy_params
 
 
-
 def prepare_data(config: TrainConfig, dataset: data_lib.Dataset) -> tuple[DeviceData, data_lib.Normalizer]:
     """Split by trajectory, standardise with the training split's statistics, and move to the device."""
     train_ds, val_ds = data_lib.split_by_trajectory(dataset, config.bc.val_fraction, config.split_seed)
@@ -199,11 +198,7 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
         return r.stochastic_return, r.deterministic_return
 
     def evaluate_in_loop(params, key):
-        if env is None or config.deferred_eval:
-            return nan, nan
-        r = envs_lib.evaluate(env, alg.policy_apply, params, norm_dev, key, config.eval_episodes,
-                              config.episode_length)
-        return r.stochastic_return, r.deterministic_return
+        return (nan, nan) if config.deferred_eval else evaluate(params, key)
 
     def bc_block_fn(dd: DeviceData):
         return bc.make_block(bc_alg, lambda k: sample_batch(dd, k, config.bc.batch_size), dd.val_obs, dd.val_action)
