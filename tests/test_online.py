@@ -112,9 +112,11 @@ def test_vmapped_seeds_equal_seeds_run_alone(pointmass):
 
 
 def test_deferred_evaluation_gives_the_in_loop_returns(pointmass):
+    """With AIRL's disentangled reward f(s) + gamma h(s') - h(s), so that this variant's run is checked too."""
     env, demos = pointmass
-    cfg = tiny_config("airl", iterations=2, eval_every=1, policy_steps=10)
-    _, m = jax.jit(online.make_train(cfg, env, demos))(jax.random.key(5))
+    cfg = tiny_config("airl", iterations=2, eval_every=1, policy_steps=10, disentangled=True)
+    carry, m = jax.jit(online.make_train(cfg, env, demos))(jax.random.key(5))
+    _assert_finite(carry, m)
     _, m_late = jax.jit(online.make_train(dataclasses.replace(cfg, deferred_eval=True), env, demos))(jax.random.key(5))
     assert m.stochastic_return.shape == m_late.stochastic_return.shape == (3,)
     np.testing.assert_allclose(m_late.stochastic_return, m.stochastic_return, rtol=1e-4, atol=1e-3)
@@ -124,9 +126,8 @@ def test_deferred_evaluation_gives_the_in_loop_returns(pointmass):
 
 @pytest.mark.parametrize("kw", [
     dict(algorithm="nail", estimator="kliep", observation="state_transition", gradient_penalty_weight=1.0),
-    dict(algorithm="airl", disentangled=True),
     dict(algorithm="gail", estimator="kliep", observation="state"),
-], ids=["nail-kliep-transition-gp", "airl-disentangled", "gail-rkl-state-no-actions"])
+], ids=["nail-kliep-transition-gp", "gail-rkl-state-no-actions"])  # (AIRL disentangled: the deferred-eval test)
 def test_online_variants_run_and_stay_finite(kw, pointmass):
     env, demos = pointmass
     if kw.get("observation") == "state":
@@ -134,6 +135,10 @@ def test_online_variants_run_and_stay_finite(kw, pointmass):
         demos = nj.Dataset(t._replace(action=None), demos.metadata)  # state-only: no expert actions at all
     cfg = tiny_config(iterations=4, eval_every=2, **kw)
     carry, m = jax.jit(online.make_train(cfg, env, demos))(jax.random.key(0))
+    _assert_finite(carry, m)
+
+
+def _assert_finite(carry, m):
     for f in ("stochastic_return", "q_loss", "reward_agent", "reward_expert"):
         assert np.all(np.isfinite(np.asarray(getattr(m, f))[1:])), f
     assert np.all(np.isfinite(jax.flatten_util.ravel_pytree(carry.disc_params)[0]))
