@@ -29,6 +29,9 @@ from nail_jax.precision import COMPUTE_DTYPES, MATMUL_PRECISIONS, with_matmul_pr
 
 
 def synthetic_data(n: int, obs_dim: int, act_dim: int, seed: int = 0) -> DeviceData:
+    """Random device-resident expert data of `n` transitions at the given dims (throughput does not depend
+    on the values): obs / next_obs / init states [n, S], tanh-bounded actions [n, A], 64 validation pairs.
+    """
     rng = np.random.default_rng(seed)
     f = lambda *s: jnp.asarray(rng.normal(size=s).astype(np.float32))
     return DeviceData(f(n, obs_dim), jnp.tanh(f(n, act_dim)), f(n, obs_dim), jnp.zeros(n, bool), f(n, obs_dim),
@@ -37,6 +40,7 @@ def synthetic_data(n: int, obs_dim: int, act_dim: int, seed: int = 0) -> DeviceD
 
 def algorithm(name: str, obs_dim: int, act_dim: int, hidden, batch: int, critic_steps: int, actor_steps: int,
               compute_dtype: str = "float32"):
+    """The library's offline `Algorithm` `name` at the benchmark's sizes (ONAIL also gets N_Q and N_pi)."""
     kw = dict(hidden=tuple(hidden), batch_size=batch)
     if name != "bc":
         kw.update(compute_dtype=compute_dtype)
@@ -46,6 +50,9 @@ def algorithm(name: str, obs_dim: int, act_dim: int, hidden, batch: int, critic_
 
 
 def peak_memory_bytes():
+    """The device's process-wide peak of allocated bytes so far (never reset), or None where the backend
+    keeps no statistics (the CPU).
+    """
     stats = jax.devices()[0].memory_stats()
     return None if not stats else stats.get("peak_bytes_in_use")
 
@@ -114,6 +121,7 @@ def time_loop(name, alg_kwargs, d: DeviceData, seeds: int, steps: int, precision
 
 
 def main(argv=None):
+    """Run the sweep of the module docstring, print its table and write the JSON to --out (after each row)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--algorithms", nargs="+", default=["onail", "valuedice", "bc"])
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 8, 64, 256])

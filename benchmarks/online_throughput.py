@@ -23,6 +23,9 @@ from nail_jax.rl.sac import SACConfig
 
 
 def make_config(algorithm: str, num_envs: int, args, rollout_only: bool) -> online.OnlineConfig:
+    """An `OnlineConfig` of one timed run: `num_envs` environments per seed, the benchmark's step counts;
+    `rollout_only` makes the discriminator and policy phases one step each, to time the rollout alone.
+    """
     sac = SACConfig(num_envs=num_envs, batch_size=args.batch_size, buffer_size=args.buffer_size,
                     hidden=tuple(args.hidden))
     return online.OnlineConfig(
@@ -56,6 +59,7 @@ def time_iterations(config, env, demos, seeds: int, repeats: int):
 
 
 def main(argv=None):
+    """Time the online iterations of the module docstring, print the table and write the JSON to --out."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="ant")
     p.add_argument("--backend", default="mjx")

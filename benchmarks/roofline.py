@@ -69,6 +69,7 @@ def xla_flops(obs_dim: int, act_dim: int, hidden, batch: int) -> dict:
 
 
 def time_fn(fn, *args, repeats: int = 5) -> float:
+    """Median wall time of `fn(*args)` over `repeats` calls, after one untimed call (compile, warm-up)."""
     jax.block_until_ready(fn(*args))
     ts = []
     for _ in range(repeats):
@@ -107,6 +108,7 @@ def matmul_rates(n: int, seeds: int, batch: int, hidden: int, precisions) -> lis
 
 
 def main(argv=None):
+    """Count the FLOPs, time the device's matmul rates, report the achieved fraction; returns the report."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--throughput", default="benchmarks/results/offline_throughput.json",
                    help="offline_throughput.py's JSON (same device), for the achieved fraction")

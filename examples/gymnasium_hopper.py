@@ -22,6 +22,7 @@ from nail_jax.envs.gymnasium import collect_demonstrations, evaluate
 
 
 def main(argv=None):
+    """Collect demonstrations in a Gymnasium MuJoCo env, train O-NAIL on them and evaluate in Gymnasium."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="Hopper-v5")
     p.add_argument("--num-demos", type=int, default=10)

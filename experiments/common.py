@@ -73,6 +73,9 @@ def add_shared_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
+    """The argument parser of `python -m experiments.<algorithm>`: the shared flags plus the iteration and
+    step counts, defaulting to the paper's hyperparameters for `algorithm`.
+    """
     p = argparse.ArgumentParser(prog=f"python -m experiments.{algorithm}", description=doc,
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     add_shared_arguments(p)
@@ -105,6 +108,9 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
 
 
 def resolve_dataset(args) -> tuple[nj.Dataset, str]:
+    """The dataset that --env names (a bundled env name, or a dataset path / Minari folder) and the name of
+    the environment to evaluate in; a clear error for an unknown name or a dataset without an env.
+    """
     if os.path.sep in args.env or args.env.endswith((".npz", ".hdf5", ".h5")) or os.path.isdir(args.env):
         ds = nj.data.load(args.env)
         env_name = args.eval_env or ds.metadata.get("env")
@@ -118,6 +124,9 @@ def resolve_dataset(args) -> tuple[nj.Dataset, str]:
 
 
 def make_config(algorithm: str, args, ds: nj.Dataset) -> nj.TrainConfig:
+    """The `TrainConfig` of an offline CLI run: the paper's defaults for `algorithm`, overridden by the
+    flags that were passed (BC: --iterations validation blocks of --actor-steps steps each).
+    """
     hidden = tuple(args.hidden)
     bc_kwargs = dict(hidden=hidden, batch_size=args.batch_size, patience=args.bc_patience)
     if algorithm == "bc":
@@ -145,6 +154,9 @@ def make_config(algorithm: str, args, ds: nj.Dataset) -> nj.TrainConfig:
 
 
 def prepare_output_dir(path: str, overwrite: bool) -> None:
+    """Create the output folder, refusing (with the fix) to overwrite a finished or started run unless
+    `overwrite`.
+    """
     if os.path.exists(os.path.join(path, "summary.json")) or os.path.exists(os.path.join(path, "config.json")):
         if not overwrite:
             raise NailError(f"output dir {path!r} already holds a run (config.json/summary.json). "
@@ -153,6 +165,7 @@ def prepare_output_dir(path: str, overwrite: bool) -> None:
 
 
 def device_name() -> str:
+    """'CPU', or the platform and kind of the first device, e.g. 'GPU NVIDIA H100 80GB HBM3'."""
     d = jax.devices()[0]
     return "CPU" if d.platform == "cpu" else f"{d.platform.upper()} {getattr(d, 'device_kind', '')}".strip()
 
@@ -239,6 +252,9 @@ def load_dataset(args):
 
 
 def setup_offline(algorithm: str, args) -> Experiment:
+    """The `Experiment` of an offline CLI run: dataset, evaluation env, config, the chunked program and
+    its summary fields (BC return, gradient steps, seed-updates/s, diverged seeds).
+    """
     ds, env_name, env = load_dataset(args)
     config = make_config(algorithm, args, ds)
     program = nj.make_program(config, ds, env)
@@ -475,6 +491,9 @@ def metrics_csv(algorithm: str, env_name: str, metrics, expert, random_) -> str:
 
 
 def write_outputs(out, algorithm, env_name, ds, exp: Experiment, carry, metrics, wall_s, compile_s, device):
+    """Write a finished run's outputs, each atomically: metrics.csv, curve.png, summary.json (returns,
+    normalised score with 95% CI, wall and compile time, device) and policy.msgpack.
+    """
     expert = ds.metadata.get("expert_return_mean")
     random_ = ds.metadata.get("random_return")
     nio.atomic_write_text(os.path.join(out, "metrics.csv"), metrics_csv(algorithm, env_name, metrics, expert, random_))

@@ -26,6 +26,7 @@ from nail_jax import data, envs, experts
 
 
 def main(argv=None) -> int:
+    """Train an expert (--trainer), or load one (--from-params), and roll out its demonstrations to .npz."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="pointmass", help="environment name (only 'pointmass' has a built-in expert)")
     p.add_argument("--num-trajectories", type=int, default=50, help="number of demonstrations (default 50)")

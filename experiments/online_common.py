@@ -19,6 +19,9 @@ DEFAULT_ENV_STEPS = {"pointmass": 100_000}  # Brax environments: 20M
 
 
 def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
+    """The argument parser of `python -m experiments.<algorithm>` for NAIL, AIRL and GAIL: the shared
+    flags plus the online ones (--env-steps, --num-envs, --transfer, the discriminator's options).
+    """
     p = argparse.ArgumentParser(prog=f"python -m experiments.{algorithm}", description=doc,
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     add_shared_arguments(p)
@@ -53,6 +56,9 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
 
 
 def make_config(algorithm: str, args, env_name: str, ds) -> online.OnlineConfig:
+    """The `OnlineConfig` of an online CLI run: iterations from --env-steps / (--num-envs x
+    --rollout-length), evaluation every --eval-every iterations (default: 20 points).
+    """
     env_steps = args.env_steps or DEFAULT_ENV_STEPS.get(env_name, 20_000_000)
     per_iter = args.num_envs * args.rollout_length
     iterations = max(1, env_steps // per_iter)
@@ -73,6 +79,9 @@ def make_config(algorithm: str, args, env_name: str, ds) -> online.OnlineConfig:
 
 
 def setup(algorithm: str, args) -> Experiment:
+    """The `Experiment` of an online CLI run: dataset, env, config, the chunked program and its summary
+    fields (env steps/s, gradient updates/s, reward-transfer returns with --transfer).
+    """
     ds, env_name, env = load_dataset(args)
     config = make_config(algorithm, args, env_name, ds)
     program = online.make_program(config, env, ds)
@@ -120,6 +129,7 @@ def setup(algorithm: str, args) -> Experiment:
 
 
 def main(algorithm: str, doc: str, argv=None) -> int:
+    """Run the online CLI for `algorithm` ('nail', 'airl' or 'gail'); returns the exit code."""
     from experiments.common import run
 
     return run(algorithm, doc, argv, parser=build_parser(algorithm, doc), setup=setup)

@@ -70,6 +70,9 @@ def configurations(methods, envs, demos, ablation_demos):
 
 
 def run_grid(args) -> list[dict]:
+    """Run every configuration of the grid in order through the CLI driver, skipping finished ones and
+    resuming started ones, until --time-budget-s is spent; returns the configurations run.
+    """
     from experiments.common import run
 
     done = []
@@ -104,6 +107,9 @@ def run_grid(args) -> list[dict]:
 
 
 def read_results(root: str) -> list[dict]:
+    """One row per finished configuration under `root` (its summary.json and config.json): method,
+    variant, env, demos, device, wall and compile time, final returns and normalised scores.
+    """
     rows = []
     for name in sorted(os.listdir(root)) if os.path.isdir(root) else []:
         s_path = os.path.join(root, name, "summary.json")
@@ -204,6 +210,7 @@ def report(root: str, out: str) -> None:
 
 
 def main(argv=None) -> int:
+    """Run the grid (or as much as --time-budget-s allows) unless --report-only, then write the --report."""
     p = argparse.ArgumentParser(prog="python -m experiments.paper_offline", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="runs/paper", help="grid folder, one sub-folder per configuration")

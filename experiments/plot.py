@@ -48,6 +48,9 @@ def read_metrics(path: str, column: str = "normalized_score") -> dict:
 
 
 def main(argv=None) -> int:
+    """Plot the runs' learning curves per environment and tabulate their final scores (curves.png,
+    scores.md, scores.json under --out).
+    """
     p = argparse.ArgumentParser(prog="python -m experiments.plot", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+", metavar="RUN_DIR")

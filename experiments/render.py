@@ -42,6 +42,7 @@ def rollout_states(env, act, key, steps: int, deterministic: bool):
 
 
 def render_frames(mj_model, qpos, qvel, width: int, height: int) -> list[np.ndarray]:
+    """Render the MuJoCo states (qpos [T, nq], qvel [T, nv]) headlessly to T RGB frames [height, width, 3]."""
     import mujoco
 
     try:
@@ -66,6 +67,7 @@ def render_frames(mj_model, qpos, qvel, width: int, height: int) -> list[np.ndar
 
 
 def write_video(frames: list[np.ndarray], path: str, fps: int) -> None:
+    """Write `frames` to `path` atomically: MP4 through imageio-ffmpeg, otherwise a GIF through Pillow."""
     tmp = f"{path}.tmp{os.getpid()}{os.path.splitext(path)[1]}"
     if path.endswith(".mp4"):
         try:
@@ -84,6 +86,7 @@ def write_video(frames: list[np.ndarray], path: str, fps: int) -> None:
 
 
 def main(argv=None) -> int:
+    """Roll out a run's (or a policy file's) policy in its Brax env and write the video."""
     p = argparse.ArgumentParser(prog="python -m experiments.render", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dir", nargs="?", help="a run folder (its policy.msgpack and config.json)")

@@ -27,6 +27,12 @@ ACTION_BOUND_TOLERANCE = 1e-5
 
 
 class Transitions(NamedTuple):
+    """Flat expert (or agent) transitions, N of them, from any number of trajectories.
+
+    Fields: obs [N, S], action [N, A] (or None for state-only demonstrations), next_obs [N, S] (the true next
+    state, also at episode ends), terminated [N] and truncated [N] (kept apart: only termination stops
+    bootstrapping), episode_id [N] int32, reward [N] or None.
+    """
     obs: Any  # [N, S]
     action: Any  # [N, A]
     next_obs: Any  # [N, S]
@@ -38,6 +44,11 @@ class Transitions(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class Dataset:
+    """Validated demonstrations: `transitions` and the file's `metadata` (env, dims, returns, command).
+
+    Build it with `load`, `load_demos`, `from_trajectories` or `select_trajectories`, which check shapes,
+    finiteness and the action bound; the properties read the dims and counts off the arrays.
+    """
     transitions: Transitions
     metadata: dict
 
@@ -296,6 +307,7 @@ def save(ds: Dataset, path: str) -> None:
 
 
 def bundled_path(env_name: str) -> str:
+    """Path of the bundled demonstrations `nail_jax/demos/<env_name>.npz` (package data; may not exist)."""
     return str(resources.files("nail_jax") / "demos" / f"{env_name}.npz")
 
 

@@ -34,6 +34,7 @@ def _h5py():
 
 
 def minari_root() -> str:
+    """Minari's dataset folder: $MINARI_DATASETS_PATH, else ~/.minari/datasets (Minari's own default)."""
     return os.environ.get("MINARI_DATASETS_PATH", os.path.join(os.path.expanduser("~"), ".minari", "datasets"))
 
 

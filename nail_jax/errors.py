@@ -14,4 +14,5 @@ class ConfigError(NailError):
 
 
 def describe(field: str, expected: str, found, fix: str) -> str:
+    """The one format of every error message: what `field` should be, what was found, and the fix."""
     return f"{field}: expected {expected}, found {found}. Fix: {fix}"

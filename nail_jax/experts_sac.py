@@ -13,6 +13,9 @@ from nail_jax.rl.sac import SAC, SACConfig, SACState, make_sac
 
 
 class ExpertProgram(NamedTuple):
+    """SAC expert training as pure pieces for a resumable driver: `init(key)` (after the random-action
+    warm-up), `chunk(state)` (eval_every env steps of training, then an evaluation), their counts.
+    """
     sac: SAC
     init: callable  # key -> SACState (after the random-action warm-up)
     chunk: callable  # state -> (state, (stochastic_return, deterministic_return, metrics))
@@ -22,6 +25,10 @@ class ExpertProgram(NamedTuple):
 
 def make_expert_program(env, config: SACConfig, total_env_steps: int, warmup_env_steps: int = 10_000,
                         eval_every_env_steps: int = 50_000, eval_episodes: int = 10) -> ExpertProgram:
+    """Build the SAC expert-training program for `env`: a random-action warm-up of `warmup_env_steps`, then
+    `num_chunks` chunks of `eval_every_env_steps` environment steps, each ended by `eval_episodes`
+    stochastic and deterministic evaluation episodes. Shapes follow `config.num_envs` parallel envs.
+    """
     sac = make_sac(config, env)
     n = config.num_envs
     warmup_iters = max(1, warmup_env_steps // n)

@@ -30,10 +30,14 @@ def atomic_write_bytes(path: str, payload: bytes) -> None:
 
 
 def atomic_write_text(path: str, text: str) -> None:
+    """Write `text` to `path` atomically (a temporary file in the same folder, then a rename)."""
     atomic_write_bytes(path, text.encode())
 
 
 def atomic_write_json(path: str, obj: Any) -> None:
+    """Write `obj` as indented, key-sorted JSON to `path` atomically; numpy scalars, arrays and tuples
+    become JSON numbers and lists.
+    """
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
 
 

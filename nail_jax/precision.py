@@ -30,6 +30,7 @@ COMPUTE_DTYPES = ("float32", "bfloat16")
 
 
 def check_matmul_precision(precision: str) -> None:
+    """Raise a ConfigError unless `precision` is one of MATMUL_PRECISIONS."""
     if precision not in MATMUL_PRECISIONS:
         raise ConfigError(describe("matmul_precision", f"one of {list(MATMUL_PRECISIONS)}", repr(precision),
                                    "pass matmul_precision='float32'"))

@@ -36,6 +36,7 @@ def choose_devices(num_seeds: int, requested: int | None = None, devices: Sequen
 
 
 def seed_mesh(devices: Sequence) -> Mesh:
+    """A one-axis device mesh over `devices`, the axis named SEED_AXIS (seeds are split along it)."""
     return Mesh(np.asarray(devices), (SEED_AXIS,))
 
 
@@ -45,6 +46,7 @@ def seed_sharding(mesh: Mesh) -> NamedSharding:
 
 
 def replicated(mesh: Mesh) -> NamedSharding:
+    """The sharding that keeps a full copy on every device of `mesh` (datasets, configs' arrays)."""
     return NamedSharding(mesh, PartitionSpec())
 
 

@@ -16,6 +16,9 @@ Array = jax.Array
 
 
 class TabularMDP(NamedTuple):
+    """A finite MDP for the exact theory tests: transitions P(s'|s, a) [S, A, S], the initial-state
+    distribution [S], and the discount gamma.
+    """
     transitions: Array  # [S, A, S], rows sum to one
     init_dist: Array  # [S]
     gamma: float

@@ -23,6 +23,9 @@ ENV_NAMES = BRAX_ENVS + ("pointmass",)
 
 @struct.dataclass
 class PointMassState:
+    """State of the point-mass task, Brax-`State`-like: obs [4] (position, velocity), reward [], done [],
+    and the physical position [2] and velocity [2].
+    """
     obs: Array
     reward: Array
     done: Array
@@ -63,6 +66,7 @@ DEFAULT_EPISODE_LENGTH = {"pointmass": 100}
 
 
 def default_episode_length(name: str) -> int:
+    """Evaluation episode length of env `name`: 100 for the point mass, 1000 (the paper's) for Brax tasks."""
     return DEFAULT_EPISODE_LENGTH.get(name, 1000)
 
 
@@ -96,6 +100,9 @@ def _with_shape_inferred_obs_size(env):
 
 
 class EvalResult(NamedTuple):
+    """Returns of one evaluation: the mean over E episodes of the stochastic and the deterministic (tanh of
+    the mean) policy, [] each, and the per-episode returns, [E] each.
+    """
     stochastic_return: Array  # [] mean over episodes
     deterministic_return: Array  # []
     stochastic_returns: Array  # [E]

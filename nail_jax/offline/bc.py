@@ -29,6 +29,7 @@ class BCConfig:
 
 
 def make_optimizer(config: BCConfig) -> optax.GradientTransformation:
+    """BC's optimiser: Adam at `config.lr`, or AdamW when `config.weight_decay` > 0."""
     if config.weight_decay > 0:
         return optax.adamw(config.lr, weight_decay=config.weight_decay)
     return optax.adam(config.lr)
@@ -40,6 +41,10 @@ def nll(policy: networks.TanhGaussianPolicy, params, obs, action) -> jax.Array:
 
 
 def make_algorithm(config: BCConfig, obs_dim: int, act_dim: int) -> Algorithm:
+    """Behavioural cloning as an offline `Algorithm`: one phase of maximum-likelihood steps on the expert's
+    (s, a), minimising -E_q[log pi(a|s)] (bc_nll_loss) with the tanh-Gaussian policy. Batches: obs [B, S],
+    action [B, A].
+    """
     policy = networks.TanhGaussianPolicy(act_dim, hidden_tuple(config.hidden))
     opt = make_optimizer(config)
 
@@ -63,6 +68,9 @@ class EarlyStoppingState:
 
 
 def init_early_stopping(train: OfflineState) -> EarlyStoppingState:
+    """Early-stopping state around BC's training state: best parameters so far (the initial ones), best
+    validation NLL +inf, no bad evaluations, not stopped, no steps taken.
+    """
     return EarlyStoppingState(train, train.policy_params, jnp.asarray(jnp.inf), jnp.zeros((), jnp.int32),
                               jnp.zeros((), bool), jnp.zeros((), jnp.int32))
 
@@ -99,4 +107,5 @@ def make_block(alg: Algorithm, sample_batch, val_obs, val_action):
 
 
 def num_blocks(config: BCConfig) -> int:
+    """How many validation blocks of `eval_interval_steps` BC runs at most (`max_steps` in all, at least 1)."""
     return max(1, config.max_steps // config.eval_interval_steps)

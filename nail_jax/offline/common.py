@@ -56,6 +56,9 @@ class OfflineState:
 
 
 class Phase(NamedTuple):
+    """One phase of an offline iteration: `num_steps` applications of `step(state, batch, key)` -> (state,
+    metrics), scanned (e.g. O-NAIL's N_Q critic steps, then its N_pi actor steps).
+    """
     name: str
     num_steps: int
     step: Callable[[OfflineState, Batch, Array], tuple[OfflineState, Metrics]]
@@ -121,6 +124,7 @@ def make_config(config_cls, overrides: dict):
 
 
 def dummy_inputs(obs_dim: int, act_dim: int) -> tuple[Array, Array]:
+    """Zero obs [1, S] and action [1, A], to initialise the policy and critic networks."""
     return jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
 
 
@@ -147,6 +151,9 @@ def dv_terms(policy, critic, critic_params, policy_params, batch: Batch, key: Ar
 
 
 def not_terminated(batch: Batch) -> Array | None:
+    """1 - terminated as float32 [B] (the bootstrap mask of the DV terms), or None when the batch has no
+    termination flags.
+    """
     return None if batch.terminated is None else 1.0 - batch.terminated.astype(jnp.float32)
 
 
@@ -224,6 +231,7 @@ def check_batch(batch: Batch, obs_dim: int, act_dim: int) -> None:
 
 
 def hidden_tuple(hidden: Sequence[int]) -> tuple[int, ...]:
+    """The hidden-layer widths as a tuple of ints (flax modules and frozen configs need a hashable tuple)."""
     return tuple(int(h) for h in hidden)
 
 

@@ -29,6 +29,11 @@ class ONAILConfig:
 
 
 def make_algorithm(config: ONAILConfig, obs_dim: int, act_dim: int) -> Algorithm:
+    """O-NAIL (Algorithm nail_alg:onail) as an offline `Algorithm`. Per iteration: N_Q DV critic steps on
+    Eq. nail_critic with a' ~ pi~ (the frozen snapshot), then N_pi actor steps on Eq. nail_actor_loss
+    (minimise E_{s~q}[E_{a~pi} Q(s, a) + KL(pi || pi~)(s)], the critic fixed), then pi~ <- pi.
+    Batches hold expert obs / action / next_obs [B, *] and initial states [B, S].
+    """
     if config.kl not in ("analytic", "sampled"):
         raise ConfigError(describe("kl", "'analytic' or 'sampled'", repr(config.kl), "pass kl='analytic'"))
     policy, critic, policy_opt, critic_opt = actor_critic(config, act_dim)

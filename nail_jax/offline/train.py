@@ -71,6 +71,10 @@ class DeviceData(NamedTuple):
 
 
 class EvalMetrics(NamedTuple):
+    """What `train` returns per evaluation point, each [P] (or [seeds, P] under vmap): gradient steps so
+    far, stochastic and deterministic returns (NaN until deferred evaluation fills them), the last
+    iteration's mean critic and actor losses, BC's validation NLL, and the divergence step (-1: healthy).
+    """
     gradient_steps: Array
     stochastic_return: Array
     deterministic_return: Array
@@ -81,6 +85,9 @@ class EvalMetrics(NamedTuple):
 
 
 class Carry(NamedTuple):
+    """The scanned state of offline `train`: the algorithm's state, the PRNG key, the BC warm-start steps
+    taken, and the step at which the seed diverged and was frozen (-1 while healthy).
+    """
     state: Any  # OfflineState, or bc.EarlyStoppingState for BC
     key: Array
     bc_steps: Array

@@ -28,6 +28,10 @@ class ValueDiceConfig:
 
 
 def make_algorithm(config: ValueDiceConfig, obs_dim: int, act_dim: int) -> Algorithm:
+    """ValueDice as an offline `Algorithm`: the saddle point of Eq. VD_obj, alternating critic steps that
+    maximise it (the same DV step as O-NAIL's, with a' ~ the current pi) and actor steps that minimise it
+    through a' and a0, `config.critic_steps` to `config.actor_steps` per iteration.
+    """
     policy, critic, policy_opt, critic_opt = actor_critic(config, act_dim)
 
     def init(key, policy_params=None) -> OfflineState:

@@ -19,6 +19,9 @@ Array = jax.Array
 
 
 class Observation(NamedTuple):
+    """The discriminator's observation o = phi(s, a, s') of the paper's p(o|tau): `fn` maps obs [B, S],
+    action [B, A], next_obs [B, S] to o [B, D]; `uses_action` False means expert actions are never read.
+    """
     fn: Callable[[Array, Array, Array], Array]  # (obs [B,S], action [B,A], next_obs [B,S]) -> o [B,D]
     uses_action: bool  # False: expert actions are never read
     name: str

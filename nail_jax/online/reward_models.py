@@ -46,6 +46,13 @@ class Samples(NamedTuple):
 
 
 class RewardModel(NamedTuple):
+    """A density-ratio estimator / discriminator and the rewards it defines, as pure functions.
+
+    `loss` is the estimator's objective (BCE Eq. dre_classification, KLIEP, or AIRL's Eq. airl_disc);
+    `reward` is what the policy maximises (NAIL / AIRL: r_lb = log phi~ + log pi~; GAIL: Eq. adv_reward);
+    `transfer_reward` is the frozen reward for reward transfer; `entropy_alpha` SAC's fixed temperature
+    (1 for the entropy-regularised objectives) or None (tuned); `log_prior` log pi~(a|s), or None.
+    """
     name: str
     init: Callable[[Array], Any]  # key -> discriminator params
     loss: Callable[..., tuple[Array, dict]]  # (params, expert, agent, pi_tilde_params, key) -> (loss, metrics)
@@ -57,6 +64,9 @@ class RewardModel(NamedTuple):
 
 
 def check(algorithm: str, estimator: str, disentangled: bool) -> None:
+    """Raise a ConfigError unless `estimator` is offered for `algorithm` and `disentangled` is used only
+    with AIRL.
+    """
     if algorithm not in ESTIMATORS:
         raise ConfigError(describe("algorithm", f"one of {sorted(ESTIMATORS)}", repr(algorithm), "pass 'nail'"))
     if estimator not in ESTIMATORS[algorithm]:

@@ -78,6 +78,9 @@ class ExpertData(NamedTuple):
 
 
 class OnlineCarry(NamedTuple):
+    """The scanned state of online `train`: SAC's state (policy, critics, replay buffer, environments),
+    the discriminator's parameters and optimiser state, the frozen snapshot pi~, and the PRNG key.
+    """
     sac: sac_lib.SACState
     disc_params: Any
     disc_opt: Any
@@ -86,6 +89,10 @@ class OnlineCarry(NamedTuple):
 
 
 class OnlineMetrics(NamedTuple):
+    """Per evaluation point, each [P] (or [seeds, P] under vmap): env and policy-gradient steps, returns,
+    the discriminator objective before and after each iteration's steps, its accuracy, the learned
+    reward on expert and agent transitions and its spread, SAC's Q loss, alpha and entropy.
+    """
     env_steps: Array
     gradient_steps: Array  # policy (SAC) gradient steps
     stochastic_return: Array
@@ -102,6 +109,7 @@ class OnlineMetrics(NamedTuple):
 
 
 def check_config(config: OnlineConfig) -> None:
+    """Raise a ConfigError naming the field and the fix for any invalid `OnlineConfig` value."""
     check_matmul_precision(config.matmul_precision)
     for f in ("iterations", "rollout_length", "disc_steps", "disc_batch_size", "policy_steps", "eval_every",
               "eval_episodes", "episode_length"):

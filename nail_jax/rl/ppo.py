@@ -33,6 +33,9 @@ Array = jax.Array
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
+    """PPO hyperparameters: each iteration collects `num_envs` x `unroll_length` steps, then runs `epochs`
+    passes of `num_minibatches` clipped-surrogate minibatch steps on GAE(`gamma`, `gae_lambda`) advantages.
+    """
     num_envs: int = 2048
     episode_length: int = 1000
     unroll_length: int = 20  # steps per environment per iteration
@@ -75,12 +78,18 @@ class PPOLearner:
 
 @struct.dataclass
 class PPOState:
+    """PPO's whole state: the learner (networks, optimiser, observation statistics), the parallel
+    environments' state, and the PRNG key.
+    """
     learner: PPOLearner
     env: VecEnvState
     key: Array
 
 
 class PPO(NamedTuple):
+    """PPO as pure functions: `init(key)`, `reset_envs(learner, key)` (for resuming with fresh
+    environments), `iteration(state)` -> (state, metrics), and `normalizer(stats)` for the saved policy.
+    """
     config: PPOConfig
     policy: networks.TanhGaussianPolicy
     init: Callable[[Array], PPOState]

@@ -12,6 +12,9 @@ Array = jax.Array
 
 @struct.dataclass
 class ReplayBuffer:
+    """A device-resident ring buffer: `data` a pytree of [capacity, ...] arrays, `ptr` the next write index,
+    `size` the filled count (<= capacity).
+    """
     data: Any  # pytree of [capacity, ...] arrays
     ptr: Array
     size: Array

@@ -24,6 +24,10 @@ Array = jax.Array
 
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
+    """Soft actor-critic hyperparameters: `num_envs` parallel environments stepped once per iteration,
+    then `updates_per_iteration` gradient steps on `batch_size` replayed transitions; `fixed_alpha` fixes
+    the entropy temperature (1 gives the objective E[r - log pi] of NAIL's policy step), None tunes it.
+    """
     num_envs: int = 16
     episode_length: int = 1000
     batch_size: int = 256
@@ -44,6 +48,9 @@ class SACConfig:
 
 @struct.dataclass
 class SACState:
+    """SAC's whole state as one pytree: policy, twin critics (stacked) and their targets, log alpha, their
+    optimiser states, the replay buffer, the environments, the key and the env-step count.
+    """
     policy_params: Any
     policy_opt: Any
     q_params: Any  # two critics, stacked on a leading axis
@@ -58,6 +65,10 @@ class SACState:
 
 
 class SAC(NamedTuple):
+    """SAC as pure functions: `init(key)`, `collect(state, random_actions)` (one vectorised env step into
+    the buffer) and `update(state, aux)` (gradient steps on replayed transitions; `aux`, e.g. the
+    discriminator and pi~ parameters, reaches the reward and log-prior functions given to `make_sac`).
+    """
     config: SACConfig
     policy: networks.TanhGaussianPolicy
     init: Callable[[Array], SACState]

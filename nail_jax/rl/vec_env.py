@@ -17,6 +17,9 @@ Array = jax.Array
 
 
 class Transition(NamedTuple):
+    """N parallel environments' step: obs [N, S], action [N, A], reward [N], next_obs [N, S] (the true next
+    state even when the episode ended and the env auto-reset), terminated [N] and truncated [N].
+    """
     obs: Array  # [N, S]
     action: Array  # [N, A]
     reward: Array  # [N]
@@ -27,6 +30,9 @@ class Transition(NamedTuple):
 
 @struct.dataclass
 class VecEnvState:
+    """N auto-resetting environments: their batched state, the step t [N] into each episode, the running
+    return [N], the return of each env's last finished episode [N] (NaN before one), and the key.
+    """
     env_state: Any  # batched environment state [N, ...]
     t: Array  # [N] steps into the current episode
     episode_return: Array  # [N] return so far of the current episode
