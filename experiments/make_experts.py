@@ -163,8 +163,10 @@ def _ppo_trainer(args, env, episode_length) -> Trainer:
         return state, {"env_steps": state.learner.env_steps, "return_train": ms["train_return"][-1], **m}
 
     # Environments are not checkpointed (they are large and PPO needs no history): a resumed run resets them.
+    # The reset is jitted like init: run eagerly, MJX's state shares buffers between leaves (qpos and q), which
+    # the chunk's buffer donation rejects ("donate the same buffer twice"); a jitted output owns its buffers.
     return Trainer("ppo", cfg.hidden, cfg.log_std_max, num_chunks, jax.jit(ppo.init), jax.jit(chunk, donate_argnums=0),
-                   lambda s: (s.learner, s.key), lambda tree, key: ppo.reset_envs(tree[0], tree[1]),
+                   lambda s: (s.learner, s.key), jax.jit(lambda tree, key: ppo.reset_envs(tree[0], tree[1])),
                    lambda s: (s.learner.policy_params, ppo.normalizer(s.learner.obs_stats)))
 
 

@@ -63,3 +63,21 @@ def test_ppo_expert_learns_the_point_mass_and_resumes(tmp_path):
     # random actions score about -115 on this task, the PD expert about -7
     assert m["expert_return_mean"] > -25 and m["random_return"] < -80, (m["expert_return_mean"], m["random_return"])
     assert np.isfinite(jax.tree.leaves(ds.transitions.obs)).all()
+
+
+def test_resumed_ppo_state_owns_its_buffers():
+    """The chunk donates its state, and XLA refuses a buffer donated twice: a resumed state (fresh Brax MJX
+    environments around the checkpointed learner) must not share buffers between leaves, as MJX's eagerly
+    built state does (qpos and q)."""
+    import argparse
+
+    import nail_jax as nj
+    from experiments.make_experts import _ppo_trainer
+
+    args = argparse.Namespace(num_envs=2, unroll_length=16, discount=0.97, entropy_cost=1e-2, learning_rate=3e-4,
+                              reward_scale=1.0, eval_every=32, env_steps=64, trainer="ppo")
+    tr = _ppo_trainer(args, nj.envs.make_env("hopper", "mjx"), 10)
+    key = jax.random.key(0)
+    restored = tr.restore(jax.device_get(tr.saved(tr.init(key))), key)  # as from a checkpoint file: host arrays
+    ptrs = [x.unsafe_buffer_pointer() for x in jax.tree.leaves(restored) if isinstance(x, jax.Array)]
+    assert len(ptrs) > 20 and len(set(ptrs)) == len(ptrs)
