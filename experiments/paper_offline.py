@@ -183,7 +183,7 @@ def report(root: str, out: str) -> None:
                 for i, y in enumerate(R):
                     label = (f"{r['algorithm']}" + (" (1/5 updates)" if ls == ":" else "")) if i == 0 else None
                     ax.plot(X, y, color=color, lw=0.7, ls=ls, alpha=0.7, label=label)
-            ax.set_title(f"{env}, {k} demos")
+            ax.set_title(f"{env}, {k} demo" + ("s" if k != 1 else ""))
             ax.set_xlabel("gradient steps")
             ax.set_ylabel("return (stochastic)")
             ax.legend(fontsize=7)
