@@ -71,7 +71,8 @@ def configurations(methods, envs, demos, ablation_demos):
 
 def run_grid(args) -> list[dict]:
     """Run every configuration of the grid in order through the CLI driver, skipping finished ones and
-    resuming started ones, until --time-budget-s is spent; returns the configurations run.
+    resuming started ones, until --time-budget-s is spent; returns the names of the finished configurations (those finished
+    earlier included).
     """
     from experiments.common import run
 

@@ -44,10 +44,10 @@ class Transitions(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class Dataset:
-    """Validated demonstrations: `transitions` and the file's `metadata` (env, dims, returns, command).
+    """Demonstrations: `transitions` and the file's `metadata` (env, dims, returns, command).
 
-    Build it with `load`, `load_demos`, `from_trajectories` or `select_trajectories`, which check shapes,
-    finiteness and the action bound; the properties read the dims and counts off the arrays.
+    `load` and `load_demos` return it validated (shapes, NaN / inf, the action bound); `validate` checks
+    one built otherwise, e.g. by `from_trajectories`. The properties read the dims and counts off the arrays.
     """
     transitions: Transitions
     metadata: dict

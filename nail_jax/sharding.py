@@ -46,7 +46,7 @@ def seed_sharding(mesh: Mesh) -> NamedSharding:
 
 
 def replicated(mesh: Mesh) -> NamedSharding:
-    """The sharding that keeps a full copy on every device of `mesh` (datasets, configs' arrays)."""
+    """The sharding that keeps a full copy on every device of `mesh` (the dataset, see `replicate`)."""
     return NamedSharding(mesh, PartitionSpec())
 
 
