@@ -24,7 +24,7 @@ import numpy as np
 
 import nail_jax as nj
 from nail_jax.io import atomic_write_json
-from nail_jax.offline.train import DeviceData, run_iteration, sample_batch
+from nail_jax.offline.train import DeviceData, run_iteration, sample_batch, tables_pay_off
 from nail_jax.precision import COMPUTE_DTYPES, MATMUL_PRECISIONS, with_matmul_precision
 
 
@@ -68,16 +68,17 @@ def program_memory_bytes(compiled):
         return None
 
 
-def make_fused(alg, d: DeviceData, seeds: int, iterations: int, precision: str = "float32", unroll: int = 1):
+def make_fused(alg, d: DeviceData, seeds: int, iterations: int, precision: str = "float32", unroll: int = 1,
+               tables: bool | None = None):
     """Compile the fused path (`iterations` iterations in one call, vmapped over `seeds`, the state donated),
-    with the library's matmul precision and scan unroll options.
+    with the library's matmul precision, scan unroll and pi~-table options (`run_iteration`'s).
     Returns (compile_s, run, program_bytes) where run() executes one call to completion and returns its
     seconds."""
     batch = alg.config.batch_size
 
     def run_iterations(state, key):
         def body(s, k):
-            return run_iteration(alg, s, k, d, batch, unroll)[0], None
+            return run_iteration(alg, s, k, d, batch, unroll, tables)[0], None
         return jax.lax.scan(body, state, jax.random.split(key, iterations))[0]
 
     fn = jax.jit(with_matmul_precision(jax.vmap(run_iterations), precision), donate_argnums=0)
@@ -145,6 +146,8 @@ def main(argv=None):
                    help="extra fused ONAIL rows at the largest seed count, one per network compute dtype")
     p.add_argument("--variant-unrolls", type=int, nargs="*", default=[2, 4],
                    help="extra fused ONAIL rows at the largest seed count, one per scan unroll")
+    p.add_argument("--variant-no-tables", action="store_true",
+                   help="an extra fused ONAIL row at the largest seed count without the per-iteration pi~ tables")
     p.add_argument("--out", default="benchmarks/results/offline_throughput.json")
     p.add_argument("--tiny", action="store_true", help="a seconds-long smoke run")
     args = p.parse_args(argv)
@@ -198,7 +201,8 @@ def main(argv=None):
                 total = sum(single_run() for _ in range(seeds))  # the single-seed program once per seed
                 rows.append(dict(mode="sequential", rate=steps * seeds / total, compile_s=None))
             for r in rows:
-                r.update(algorithm=name, seeds=seeds, peak_bytes=peak_memory_bytes(), precision=args.precision, unroll=1)
+                r.update(algorithm=name, seeds=seeds, peak_bytes=peak_memory_bytes(), precision=args.precision, unroll=1,
+                         pi_tilde_tables=tables_pay_off(alg, d, args.batch_size))
                 report(r)
         if name != "onail":
             continue
@@ -207,15 +211,19 @@ def main(argv=None):
         variants = ([(f"fused precision={p_}", p_, 1, "float32") for p_ in args.variant_precisions]
                     + [(f"fused dtype={t}", "default", 1, t) for t in args.variant_dtypes]
                     + [(f"fused unroll={u}", args.precision, u, "float32") for u in args.variant_unrolls])
-        for mode, precision, unroll, dtype in variants:
+        variants = [v + (None,) for v in variants]
+        if args.variant_no_tables:
+            variants.append(("fused pi~ tables off", args.precision, 1, "float32", False))
+        for mode, precision, unroll, dtype, tables in variants:
             v_alg = alg if dtype == "float32" else algorithm(
                 name, args.obs_dim, args.act_dim, args.hidden, args.batch_size, args.critic_steps, args.actor_steps,
                 dtype)
-            compile_s, run, mem = make_fused(v_alg, d, seeds, iterations, precision, unroll)
+            compile_s, run, mem = make_fused(v_alg, d, seeds, iterations, precision, unroll, tables)
             steps = iterations * alg.steps_per_iteration
             rate = steps * seeds / float(np.median([run() for _ in range(args.repeats)]))
             report(dict(mode=mode, rate=rate, compile_s=compile_s, program_bytes=mem, algorithm=name, seeds=seeds,
-                        peak_bytes=peak_memory_bytes(), precision=precision, unroll=unroll, compute_dtype=dtype))
+                        peak_bytes=peak_memory_bytes(), precision=precision, unroll=unroll, compute_dtype=dtype,
+                        pi_tilde_tables=tables_pay_off(alg, d, args.batch_size) if tables is None else tables))
     print(f"wrote {args.out}")
     return results
 

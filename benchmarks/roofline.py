@@ -33,19 +33,26 @@ def dense_flops(sizes) -> int:
     return sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
 
 
-def analytic_flops(obs_dim: int, act_dim: int, hidden, batch: int) -> dict:
+def analytic_flops(obs_dim: int, act_dim: int, hidden, batch: int, table_rows_per_step: float | None = None) -> dict:
     """FLOPs of one ONAIL critic step and one actor step (B = B0 = batch), from layer sizes.
 
     critic step: pi~ forward at s' and s0 (no gradient); Q forward at (s,a), (s',a'), (s0,a0) and its
                  backward, weight gradients plus hidden-layer input gradients (~2x forward);
     actor step:  pi forward + backward (~3x), pi~ forward, Q forward and its backward to the action input
                  only (Q's weights are frozen: ~2x forward in total).
+    With pi~ tables (`table_rows_per_step` = table rows per iteration / steps per iteration) no step runs
+    pi~; each pays instead its share of the once-per-iteration table forward.
     """
     h = list(hidden)
     f_pi = dense_flops([obs_dim] + h + [2 * act_dim])
     f_q = dense_flops([obs_dim + act_dim] + h + [1])
-    critic = batch * (2 * f_pi + 3 * 3 * f_q)
-    actor = batch * (3 * f_pi + f_pi + 2 * f_q)
+    if table_rows_per_step is None:
+        critic = batch * (2 * f_pi + 3 * 3 * f_q)
+        actor = batch * (3 * f_pi + f_pi + 2 * f_q)
+    else:
+        table = table_rows_per_step * f_pi
+        critic = batch * 3 * 3 * f_q + table
+        actor = batch * (3 * f_pi + 2 * f_q) + table
     return {"policy_forward_per_sample": f_pi, "critic_forward_per_sample": f_q, "critic_step": critic,
             "actor_step": actor}
 
@@ -118,6 +125,8 @@ def main(argv=None):
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--critic-steps", type=int, default=100, help="N_Q of the timed iteration (weights the mix)")
     p.add_argument("--actor-steps", type=int, default=1000, help="N_pi of the timed iteration")
+    p.add_argument("--dataset-size", type=int, default=50_000,
+                   help="offline_throughput.py's transitions (= its initial states): the pi~ tables' rows / 3")
     p.add_argument("--matmul-size", type=int, default=8192)
     p.add_argument("--seeds", type=int, default=256)
     p.add_argument("--out", default="benchmarks/results/roofline.json")
@@ -125,22 +134,29 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.tiny:
         args.matmul_size, args.seeds, args.hidden, args.batch_size = 256, 2, [16, 16], 16
+        args.dataset_size = 500  # offline_throughput.py --tiny's
 
     device = jax.devices()[0]
     dev_name = "CPU" if device.platform == "cpu" else device.device_kind
     fl = analytic_flops(args.obs_dim, args.act_dim, args.hidden, args.batch_size)
     fx = xla_flops(args.obs_dim, args.act_dim, args.hidden, args.batch_size)
-    mix = (args.critic_steps * fl["critic_step"] + args.actor_steps * fl["actor_step"]) / (
-        args.critic_steps + args.actor_steps)
+    steps = args.critic_steps + args.actor_steps
+    mix_of = lambda f: (args.critic_steps * f["critic_step"] + args.actor_steps * f["actor_step"]) / steps
+    mix = mix_of(fl)
+    fl_tables = analytic_flops(args.obs_dim, args.act_dim, args.hidden, args.batch_size,
+                               table_rows_per_step=3 * args.dataset_size / steps)
+    mix_tables = mix_of(fl_tables)
     precisions = ["float32", "tensorfloat32", "default", "bfloat16", BF16_INPUTS]
     rates = matmul_rates(args.matmul_size, args.seeds, args.batch_size, args.hidden[0], precisions)
     result = {"device": dev_name, "jax": jax.__version__, "args": vars(args), "analytic_flops": fl,
-              "xla_flops": fx, "flops_per_update": mix, "matmul": rates, "achieved": []}
+              "xla_flops": fx, "flops_per_update": mix, "analytic_flops_with_pi_tilde_tables": fl_tables,
+              "flops_per_update_with_pi_tilde_tables": mix_tables, "matmul": rates, "achieved": []}
 
     print(f"device: {dev_name}")
     print(f"FLOPs per step (layer sizes / XLA cost analysis): critic {fl['critic_step'] / 1e6:.1f} M / "
           f"{fx.get('critic_step', float('nan')) / 1e6:.1f} M, actor {fl['actor_step'] / 1e6:.1f} M / "
-          f"{fx.get('actor_step', float('nan')) / 1e6:.1f} M; iteration mix {mix / 1e6:.1f} M per update")
+          f"{fx.get('actor_step', float('nan')) / 1e6:.1f} M; iteration mix {mix / 1e6:.1f} M per update "
+          f"({mix_tables / 1e6:.1f} M with pi~ tables)")
     print(f"{'matmul shape':<14} {'precision':<13} {'TFLOP/s':>8}")
     for r in rates:
         print(f"{r['shape']:<14} {r['precision']:<13} {r['tflops']:>8.1f}")
@@ -157,7 +173,7 @@ def main(argv=None):
         for row in tp["rows"]:
             if row["algorithm"] != "onail" or not row["mode"].startswith("fused"):
                 continue
-            tf = row["rate"] * mix / 1e12
+            tf = row["rate"] * (mix_tables if row.get("pi_tilde_tables") else mix) / 1e12
             prec = BF16_INPUTS if row.get("compute_dtype") == "bfloat16" else row.get("precision", "default")
             frac = tf / peak[prec] if prec in peak else float("nan")
             frac_layer = tf / layer[prec] if prec in layer else float("nan")

@@ -326,3 +326,35 @@ def test_deferred_evaluation_gives_the_in_loop_returns(pointmass, algorithm):
     np.testing.assert_allclose(m_late.stochastic_return, m_loop.stochastic_return, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(m_late.deterministic_return, m_loop.deterministic_return, rtol=1e-4, atol=1e-4)
     np.testing.assert_array_equal(m_late.gradient_steps, m_loop.gradient_steps)
+
+
+def test_pi_tilde_tables_give_the_steps_that_recompute_pi_tilde():
+    """O-NAIL's once-per-iteration table of pi~ outputs feeds each step the values it would compute itself."""
+    from benchmarks.offline_throughput import synthetic_data
+    from nail_jax.offline.train import frozen_policy_tables, run_iteration, tables_pay_off
+
+    d = synthetic_data(300, 11, 3)
+    alg = nj.make_algorithm("onail", 11, 3, hidden=(16, 16), batch_size=8, critic_steps=3, actor_steps=40)
+    state = alg.init(jax.random.key(0))
+    # pi~ unlike pi, so that a step reading pi's outputs in place of pi~'s would differ
+    state = state.replace(pi_tilde_params=jax.tree.map(lambda x: 1.3 * x + 0.05, state.pi_tilde_params))
+    tables = frozen_policy_tables(alg, state, d)
+    mean, log_std = alg.policy.apply(state.pi_tilde_params, d.next_obs)
+    np.testing.assert_allclose(tables.next_obs[0], mean, atol=1e-6)
+    np.testing.assert_allclose(tables.next_obs[1], log_std, atol=1e-6)
+    key = jax.random.key(5)
+    for phase in alg.phases:
+        fresh, m_fresh = phase.step(state, sample_batch(d, key, 8), key)
+        cached, m_cached = phase.step(state, sample_batch(d, key, 8, tables), key)
+        np.testing.assert_allclose(m_cached["loss"], m_fresh["loss"], rtol=1e-5)
+        for a, b in zip(jax.tree.leaves((fresh.policy_params, fresh.critic_params)),
+                        jax.tree.leaves((cached.policy_params, cached.critic_params))):
+            np.testing.assert_allclose(a, b, atol=1e-6)
+    # a whole iteration, tables forced on against off: the same losses
+    run = lambda t: jax.jit(lambda s, k: run_iteration(alg, s, k, d, 8, 1, t))(state, key)[1]
+    np.testing.assert_allclose(jnp.stack(run(True)), jnp.stack(run(False)), rtol=1e-4)
+    # tabulating pays off at 43 steps of 8 rows against 900 table rows? No; at the paper's 11000 steps, yes.
+    assert not tables_pay_off(alg, d, 8)
+    paper = nj.make_algorithm("onail", 11, 3, hidden=(16, 16), batch_size=8)
+    assert tables_pay_off(paper, d, 8)
+    assert not tables_pay_off(nj.make_algorithm("valuedice", 11, 3, hidden=(16, 16)), d, 8)

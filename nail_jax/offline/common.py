@@ -19,6 +19,16 @@ Array = jax.Array
 Metrics = dict
 
 
+class FrozenPolicyOutputs(NamedTuple):
+    """(mean, log_std) of the frozen pi~ at a batch's obs [B, A], next_obs [B, A] and init_obs [B0, A],
+    each a pair: computed once per iteration for the whole dataset and gathered with the batch (see
+    `nail_jax.offline.train.run_iteration`), instead of one pi~ forward per gradient step."""
+
+    obs: tuple[Array, Array]
+    next_obs: tuple[Array, Array]
+    init_obs: tuple[Array, Array]
+
+
 class Batch(NamedTuple):
     """One minibatch of expert transitions. Every field [B, d] (terminated [B])."""
 
@@ -27,6 +37,8 @@ class Batch(NamedTuple):
     next_obs: Array
     init_obs: Array  # states s0 of the (1 - gamma) E[Q(s0, a0)] term
     terminated: Array | None = None  # optional; a terminated transition has no continuation value
+    # Optional: pi~'s outputs at these states, exactly what the step would compute itself (O-NAIL only).
+    pi_tilde: FrozenPolicyOutputs | None = None
 
 
 @struct.dataclass
@@ -75,6 +87,9 @@ class Algorithm(NamedTuple):
     end_of_iteration: Callable[[OfflineState], OfflineState]
     policy: networks.TanhGaussianPolicy
     critic: networks.QCritic | None
+    # The parameters of a policy that stays frozen for a whole iteration (O-NAIL's pi~), whose outputs the
+    # steps read from `Batch.pi_tilde` when it is given; None for algorithms without one.
+    frozen_policy: Callable[[OfflineState], Any] | None = None
 
     @property
     def steps_per_iteration(self) -> int:
@@ -135,19 +150,29 @@ def sample_actions(policy: networks.TanhGaussianPolicy, params, obs: Array, key:
     return a, u, logp, mean, log_std
 
 
-def dv_terms(policy, critic, critic_params, policy_params, batch: Batch, key: Array):
+def dv_terms(policy, critic, critic_params, policy_params, batch: Batch, key: Array,
+             sampler_outputs: tuple[tuple[Array, Array], tuple[Array, Array]] | None = None):
     """Q(s,a), Q(s',a'), Q(s0,a0) with a' ~ pi(.|s'), a0 ~ pi(.|s0) for the parameters given.
 
     ONAIL passes pi~ as `policy_params` and differentiates in the critic; ValueDice passes the current
-    policy and differentiates in both. Returns (q_expert [B], q_next [B], q_init [B0], a0 [B0, A]).
+    policy and differentiates in both. `sampler_outputs`, if given, are the policy's ((mean, log_std) at s',
+    (mean, log_std) at s0), precomputed; the samples are then the same. Returns (q_expert [B], q_next [B],
+    q_init [B0], a0 [B0, A]).
     """
     k_next, k_init = jax.random.split(key)
-    a_next = sample_actions(policy, policy_params, batch.next_obs, k_next)[0]
-    a_init = sample_actions(policy, policy_params, batch.init_obs, k_init)[0]
-    q_e = critic.apply(critic_params, batch.obs, batch.action)
-    q_n = critic.apply(critic_params, batch.next_obs, a_next)
-    q_0 = critic.apply(critic_params, batch.init_obs, a_init)
-    return q_e, q_n, q_0, a_init
+    B = batch.next_obs.shape[0]
+    if sampler_outputs is None:
+        # One policy forward on [s'; s0] and one critic forward on [(s,a); (s',a'); (s0,a0)] below: the matmuls
+        # are row-independent, so this equals separate calls, but each layer is one 2-3x taller matmul
+        # (fewer, better-shaped kernels; the step is bound by the small per-seed matmuls and their traffic).
+        mean, log_std = policy.apply(policy_params, jnp.concatenate([batch.next_obs, batch.init_obs], 0))
+        sampler_outputs = (mean[:B], log_std[:B]), (mean[B:], log_std[B:])
+    (mean_n, log_std_n), (mean_0, log_std_0) = sampler_outputs
+    a_next = distributions.sample(k_next, mean_n, log_std_n)[0]
+    a_init = distributions.sample(k_init, mean_0, log_std_0)[0]
+    q = critic.apply(critic_params, jnp.concatenate([batch.obs, batch.next_obs, batch.init_obs], 0),
+                     jnp.concatenate([batch.action, a_next, a_init], 0))
+    return q[:B], q[B:2 * B], q[2 * B:], a_init
 
 
 def not_terminated(batch: Batch) -> Array | None:
@@ -159,16 +184,21 @@ def not_terminated(batch: Batch) -> Array | None:
 
 def make_dv_critic_step(policy, critic, critic_opt: optax.GradientTransformation, gamma: float,
                         sampling_params: Callable[[OfflineState], Any],
-                        gradient_penalty_weight: float = 0.0, orthogonal_weight: float = 0.0):
+                        gradient_penalty_weight: float = 0.0, orthogonal_weight: float = 0.0,
+                        sampler_is_frozen: bool = False):
     """One Adam step on the DV critic loss (Eq. nail_critic) with actions from `sampling_params(state)`:
-    pi~ for ONAIL, the current pi for ValueDice. The policy is not touched."""
+    pi~ for ONAIL, the current pi for ValueDice. The policy is not touched. With `sampler_is_frozen` (ONAIL)
+    the step reads the sampler's outputs from `batch.pi_tilde` when the batch carries them."""
 
     def step(state: OfflineState, batch: Batch, key: Array):
         k_terms, k_gp = jax.random.split(key)
         sampler = jax.lax.stop_gradient(sampling_params(state))
+        cached = None
+        if sampler_is_frozen and batch.pi_tilde is not None:
+            cached = jax.lax.stop_gradient((batch.pi_tilde.next_obs, batch.pi_tilde.init_obs))
 
         def loss_fn(critic_params):
-            q_e, q_n, q_0, a_init = dv_terms(policy, critic, critic_params, sampler, batch, k_terms)
+            q_e, q_n, q_0, a_init = dv_terms(policy, critic, critic_params, sampler, batch, k_terms, cached)
             gp = 0.0
             if gradient_penalty_weight > 0.0:
                 real = jnp.concatenate([batch.obs, batch.action], -1)

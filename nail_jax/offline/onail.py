@@ -43,13 +43,17 @@ def make_algorithm(config: ONAILConfig, obs_dim: int, act_dim: int) -> Algorithm
         return state.replace(pi_tilde_params=state.policy_params)
 
     critic_step = make_dv_critic_step(policy, critic, critic_opt, config.gamma, lambda s: s.pi_tilde_params,
-                                      config.gradient_penalty_weight, config.orthogonal_weight)
+                                      config.gradient_penalty_weight, config.orthogonal_weight,
+                                      sampler_is_frozen=True)
 
     def actor_loss(policy_params, state: OfflineState, batch, key):
         """Eq. nail_actor_loss on the expert states z(s) = q(s), with Q and pi~ fixed."""
         a, u, logp, mean, log_std = sample_actions(policy, policy_params, batch.obs, key)
         q_pi = critic.apply(jax.lax.stop_gradient(state.critic_params), batch.obs, a)
-        mean_t, log_std_t = jax.lax.stop_gradient(policy.apply(state.pi_tilde_params, batch.obs))
+        if batch.pi_tilde is not None:  # precomputed for the iteration (pi~ is frozen during it)
+            mean_t, log_std_t = jax.lax.stop_gradient(batch.pi_tilde.obs)
+        else:
+            mean_t, log_std_t = jax.lax.stop_gradient(policy.apply(state.pi_tilde_params, batch.obs))
         if config.kl == "analytic":
             kl = distributions.kl_divergence(mean, log_std, mean_t, log_std_t)
         else:
@@ -62,4 +66,5 @@ def make_algorithm(config: ONAILConfig, obs_dim: int, act_dim: int) -> Algorithm
         return state.replace(pi_tilde_params=state.policy_params)
 
     phases = (Phase("critic", config.critic_steps, critic_step), Phase("actor", config.actor_steps, actor_step))
-    return Algorithm("onail", config, init, phases, refresh_pi_tilde, policy, critic)
+    return Algorithm("onail", config, init, phases, refresh_pi_tilde, policy, critic,
+                     frozen_policy=lambda s: s.pi_tilde_params)

@@ -20,7 +20,7 @@ from nail_jax.errors import ConfigError, describe
 from nail_jax.precision import check_matmul_precision, with_matmul_precision
 from nail_jax.offline import bc
 from nail_jax.offline.api import ALGORITHMS, make_algorithm
-from nail_jax.offline.common import Algorithm, Batch, OfflineState, make_config
+from nail_jax.offline.common import Algorithm, Batch, FrozenPolicyOutputs, OfflineState, make_config
 
 Array = jax.Array
 
@@ -40,9 +40,10 @@ class TrainConfig:
     init_states: str = "all"  # s0: "all" expert states (O-NAIL) or the "first" state of each trajectory
     bc_warm_start: bool = True
     split_seed: int = 0  # the train/validation split of trajectories
-    # Performance knobs (benchmarks/README measure them); neither changes the maths.
+    # Performance knobs (benchmarks/README measure them); none changes the maths.
     matmul_precision: str = "float32"  # see nail_jax.precision: "float32" | "tensorfloat32" | "bfloat16" | "default"
     scan_unroll: int = 1  # gradient steps per iteration of each phase's lax.scan loop
+    pi_tilde_tables: bool | None = None  # O-NAIL: tabulate pi~ once per iteration (None: when it pays off)
     # Evaluate after training instead of at each evaluation point: the policy and PRNG key of every point are
     # kept and all points are rolled out in one batched rollout. The returns equal those of in-loop evaluation;
     # on a GPU, where a 1000-step MJX rollout costs about the same for 10 or 10,000 environments (the steps
@@ -147,24 +148,56 @@ def prepare_data(config: TrainConfig, dataset: data_lib.Dataset) -> tuple[Device
     return dd, norm
 
 
-def sample_batch(d: DeviceData, key: Array, batch_size: int) -> Batch:
-    """A uniform minibatch, drawn on the device (with replacement)."""
+def sample_batch(d: DeviceData, key: Array, batch_size: int, tables: FrozenPolicyOutputs | None = None) -> Batch:
+    """A uniform minibatch, drawn on the device (with replacement); with `tables` (the frozen policy's
+    outputs at every dataset state, from `frozen_policy_tables`) the batch also carries their rows."""
     k1, k2 = jax.random.split(key)
     i = jax.random.randint(k1, (batch_size,), 0, d.obs.shape[0])
     j = jax.random.randint(k2, (batch_size,), 0, d.init_obs.shape[0])
-    return Batch(d.obs[i], d.action[i], d.next_obs[i], d.init_obs[j], d.terminated[i])
+    pi_tilde = None
+    if tables is not None:
+        rows = lambda t, r: (t[0][r], t[1][r])
+        pi_tilde = FrozenPolicyOutputs(rows(tables.obs, i), rows(tables.next_obs, i), rows(tables.init_obs, j))
+    return Batch(d.obs[i], d.action[i], d.next_obs[i], d.init_obs[j], d.terminated[i], pi_tilde)
+
+
+TABLE_CHUNK = 4096  # rows per policy forward when tabulating: bounds the activations' memory under vmap
+
+
+def frozen_policy_tables(alg: Algorithm, state: OfflineState, d: DeviceData) -> FrozenPolicyOutputs:
+    """The frozen policy's (mean, log_std) at every obs, next_obs [N, A] and init_obs [M, A] of the data."""
+    params = alg.frozen_policy(state)
+    table = lambda x: jax.lax.map(lambda o: alg.policy.apply(params, o), x, batch_size=min(TABLE_CHUNK, x.shape[0]))
+    return FrozenPolicyOutputs(table(d.obs), table(d.next_obs), table(d.init_obs))
+
+
+def tables_pay_off(alg: Algorithm, d: DeviceData, batch_size: int) -> bool:
+    """Whether tabulating the frozen policy once per iteration (2N + M rows) costs less than the forwards it
+    saves: at least `batch_size` rows per gradient step (O-NAIL's actor step reads pi~ at B states, its
+    critic step at 2B). True for the paper's 1000 + 10000 steps, false for the 5 + 1 ablation."""
+    if alg.frozen_policy is None:
+        return False
+    return alg.steps_per_iteration * batch_size > 2 * d.obs.shape[0] + d.init_obs.shape[0]
 
 
 def run_iteration(alg: Algorithm, state: OfflineState, key: Array, d: DeviceData, batch_size: int,
-                  unroll: int = 1):
+                  unroll: int = 1, pi_tilde_tables: bool | None = None):
     """One iteration: each phase as a `lax.scan` of its steps (`unroll` steps per loop trip, which lets
     XLA fuse across steps and saves loop overhead), then the end-of-iteration hook.
+
+    For an algorithm with a policy frozen through the iteration (O-NAIL's pi~), its outputs at every dataset
+    state are computed once, here, and gathered with each batch: the same values the steps would compute
+    (the policy's layers act row by row), without a pi~ forward per step. `pi_tilde_tables` forces this on
+    or off; None (default) decides by `tables_pay_off`.
     Returns the state and the mean loss of each phase."""
+    if pi_tilde_tables is None:
+        pi_tilde_tables = tables_pay_off(alg, d, batch_size)
+    tables = frozen_policy_tables(alg, state, d) if pi_tilde_tables and alg.frozen_policy is not None else None
     phase_losses = []
     for phase, k in zip(alg.phases, jax.random.split(key, len(alg.phases))):
         def body(s, kk, phase=phase):
             k_b, k_s = jax.random.split(kk)
-            s, m = phase.step(s, sample_batch(d, k_b, batch_size), k_s)
+            s, m = phase.step(s, sample_batch(d, k_b, batch_size, tables), k_s)
             return s, m["loss"]
 
         state, ls = jax.lax.scan(body, state, jax.random.split(k, phase.num_steps),
@@ -260,7 +293,8 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
 
             def body(c, k):
                 s, div = c
-                new, phase_losses = run_iteration(alg, s, k, dd, batch_size, config.scan_unroll)
+                new, phase_losses = run_iteration(alg, s, k, dd, batch_size, config.scan_unroll,
+                                                   config.pi_tilde_tables)
                 losses = jnp.stack(phase_losses)
                 # A non-finite loss or parameter freezes this seed only; the other seeds go on.
                 ok = all_finite((new.policy_params, new.critic_params)) & jnp.all(jnp.isfinite(losses))

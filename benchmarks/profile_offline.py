@@ -1,0 +1,203 @@
+"""Where the time of the fused offline update goes: a device profile of `offline_throughput.py`'s fused
+program, summarised per XLA op (matmuls, fusions of elementwise work, the optimiser, sampling).
+
+    python benchmarks/profile_offline.py --seeds 256 --out benchmarks/results/profile   # on the GPU
+    python benchmarks/profile_offline.py --summarise benchmarks/results/profile         # anywhere, needs xprof
+    python benchmarks/profile_offline.py --tiny --out /tmp/profile                      # seconds on a CPU
+
+The first form traces one timed call (after an untimed warm-up) with `jax.profiler` and writes the raw
+trace (`*.xplane.pb`) under --out together with the call's wall time. The second reads such a trace with
+xprof's converters (`pip install xprof`) and prints, per op category and for the costliest ops, the device
+time per gradient step: what `benchmarks/roofline.py` cannot see, since it counts only matmul FLOPs.
+A measurement, never a test.
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import re
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+# --summarise runs where only xprof is installed (no jax): the library is imported by `trace` alone.
+COMPUTE_DTYPES = ("float32", "bfloat16")
+MATMUL_PRECISIONS = ("default", "float32", "tensorfloat32", "bfloat16")
+
+
+def _write_json(path: str, obj) -> None:
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(tmp, path)  # atomic, like nail_jax.io.atomic_write_json
+
+
+def trace(args) -> dict:
+    """Compile the fused program, warm it up, then trace one call into args.out; returns the run's record."""
+    import jax
+
+    from benchmarks.offline_throughput import algorithm, make_fused, synthetic_data
+
+    alg = algorithm(args.algorithm, args.obs_dim, args.act_dim, args.hidden, args.batch_size, args.critic_steps,
+                    args.actor_steps, args.compute_dtype)
+    d = synthetic_data(args.dataset_size, args.obs_dim, args.act_dim)
+    compile_s, run, mem = make_fused(alg, d, args.seeds, 1, args.precision)
+    untraced_s = run()
+    os.makedirs(args.out, exist_ok=True)
+    with jax.profiler.trace(args.out):
+        traced_s = run()
+    steps = alg.steps_per_iteration
+    rec = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "algorithm": args.algorithm,
+           "seeds": args.seeds, "compute_dtype": args.compute_dtype, "precision": args.precision,
+           "phases": {p.name: p.num_steps for p in alg.phases}, "steps": steps, "compile_s": compile_s,
+           "call_s": untraced_s, "traced_call_s": traced_s, "program_bytes": mem,
+           "seed_updates_per_s": steps * args.seeds / untraced_s}
+    _write_json(os.path.join(args.out, "run.json"), rec)
+    print(json.dumps(rec))
+    return rec
+
+
+CATEGORIES = [  # (category, regex on the op name / expression), first match wins
+    ("matmul", r"dot|gemm|cublas|custom-call|triton_gemm|matmul"),
+    ("random bits / sampling", r"threefry|rng|random|iota|gather|dynamic-slice"),
+    ("reduction", r"reduce"),
+    ("copy / transpose", r"copy|transpose|bitcast"),
+    ("loop fusion (elementwise)", r"fusion"),
+]
+
+
+def categorise(name: str, expression: str = "") -> str:
+    """The CATEGORIES bucket of an HLO op, from its name and expression."""
+    text = f"{name} {expression}".lower()
+    for cat, pat in CATEGORIES:
+        if re.search(pat, text):
+            return cat
+    return "other"
+
+
+def summarise(trace_dir: str, top: int = 25) -> dict:
+    """Per-category and per-op device time of a trace written by `trace`, per gradient step, via xprof."""
+    from xprof.convert import raw_to_tool_data
+
+    paths = sorted(glob.glob(os.path.join(trace_dir, "**", "*.xplane.pb"), recursive=True))
+    if not paths:
+        raise FileNotFoundError(f"no *.xplane.pb under {trace_dir}: run this script without --summarise first")
+    run_path = os.path.join(trace_dir, "run.json")
+    rec = json.load(open(run_path)) if os.path.exists(run_path) else {"steps": 1}
+    data, _ = raw_to_tool_data.xspace_to_tool_data(paths[-1:], "hlo_stats", {})
+    table = json.loads(data)
+    table = table[0] if isinstance(table, list) else table
+    cols = [c["id"] if isinstance(c, dict) else c for c in table["cols"]]
+    rows = [[v["v"] if isinstance(v, dict) else v for v in r["c"]] for r in table["rows"]]
+    col = {c: i for i, c in enumerate(cols)}
+    total_key = next(k for k in ("total_self_time", "total_time") if k in col)
+    name_key = next(k for k in ("hlo_op_name", "op_name") if k in col)
+    expr_key = next((k for k in ("hlo_op_expression", "op_expression") if k in col), None)
+    cat_key = next((k for k in ("category",) if k in col), None)
+    occ_key = next((k for k in ("occurrences",) if k in col), None)
+    steps = rec.get("steps", 1)
+    by_cat, ops = {}, []
+    for r in rows:
+        us = float(r[col[total_key]])
+        expr = str(r[col[expr_key]]) if expr_key else ""
+        cat = categorise(f"{r[col[name_key]]} {r[col[cat_key]] if cat_key else ''}", expr)
+        by_cat[cat] = by_cat.get(cat, 0.0) + us
+        ops.append((us, str(r[col[name_key]]), cat, int(r[col[occ_key]]) if occ_key else None, expr[:160]))
+    total = sum(by_cat.values())
+    out = {"run": rec, "total_device_us": total, "per_step_us": total / steps,
+           "categories": {k: {"us_per_step": v / steps, "fraction": v / total} for k, v in
+                          sorted(by_cat.items(), key=lambda kv: -kv[1])},
+           "top_ops": [{"op": n, "category": c, "us_per_step": us / steps, "fraction": us / total,
+                        "occurrences": o, "expression": e} for us, n, c, o, e in sorted(ops, reverse=True)[:top]]}
+    print(f"{rec.get('device', '?')}: {rec.get('seeds', '?')} seeds, {rec.get('compute_dtype', '?')}, "
+          f"{steps} steps; device time {total / 1e3:.1f} ms, {total / steps:.1f} us per step")
+    for k, v in out["categories"].items():
+        print(f"  {k:<28} {v['us_per_step']:>9.1f} us/step  {100 * v['fraction']:5.1f}%")
+    for o in out["top_ops"]:
+        print(f"  {o['us_per_step']:>8.1f} us/step {100 * o['fraction']:5.1f}%  {o['category']:<26} {o['op']:<28} "
+              f"{o['expression'][:90]}")
+    return out
+
+
+def summarise_trace_json(trace_dir: str, top: int = 25) -> dict:
+    """Device time per gradient step from the trace viewer's events (`*.trace.json.gz`), grouped by device
+    line ("XLA Ops" where the profiler derives it, else the GPU streams' kernels): needs no xprof."""
+    import gzip
+
+    paths = sorted(glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"), recursive=True))
+    if not paths:
+        raise FileNotFoundError(f"no *.trace.json.gz under {trace_dir}: run this script without --summarise first")
+    run_path = os.path.join(trace_dir, "run.json")
+    rec = json.load(open(run_path)) if os.path.exists(run_path) else {"steps": 1}
+    steps = rec.get("steps", 1)
+    d = json.load(gzip.open(paths[-1]))
+    events = d["traceEvents"] if isinstance(d, dict) else d
+    procs = {e["pid"]: e["args"]["name"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
+    threads = {(e["pid"], e.get("tid")): e["args"]["name"] for e in events
+               if e.get("ph") == "M" and e.get("name") == "thread_name"}
+    lines: dict = {}
+    for e in events:
+        if e.get("ph") != "X" or not procs.get(e["pid"], "").startswith("/device:"):
+            continue
+        line = threads.get((e["pid"], e.get("tid")), "?")
+        line = "XLA Ops" if "XLA Ops" in line else ("kernels" if "Stream" in line else line)
+        per = lines.setdefault(line, {})
+        per[e["name"]] = per.get(e["name"], 0.0) + float(e.get("dur", 0.0))
+    out = {"run": rec, "lines": {}}
+    for line, per in lines.items():
+        total = sum(per.values())
+        cats: dict = {}
+        for n, us in per.items():
+            c = categorise(n)
+            cats[c] = cats.get(c, 0.0) + us
+        out["lines"][line] = {"per_step_us": total / steps,
+                              "categories": {k: v / steps for k, v in sorted(cats.items(), key=lambda kv: -kv[1])},
+                              "top": [(n, us / steps) for n, us in sorted(per.items(), key=lambda kv: -kv[1])[:top]]}
+        print(f"== {line}: {total / steps:.1f} us per step over {steps} steps ({len(per)} distinct names)")
+        for k, v in out["lines"][line]["categories"].items():
+            print(f"  {k:<28} {v:>9.1f} us/step  {100 * v * steps / total:5.1f}%")
+        for n, us in out["lines"][line]["top"]:
+            print(f"  {us:>8.1f} us/step  {n[:120]}")
+    return out
+
+
+def main(argv=None):
+    """Trace the fused program (default) or --summarise an existing trace; returns the record."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--algorithm", default="onail", choices=["onail", "valuedice", "bc"])
+    p.add_argument("--seeds", type=int, default=256)
+    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--obs-dim", type=int, default=27)
+    p.add_argument("--act-dim", type=int, default=8)
+    p.add_argument("--dataset-size", type=int, default=50_000)
+    p.add_argument("--critic-steps", type=int, default=10, help="ONAIL N_Q of the traced iteration")
+    p.add_argument("--actor-steps", type=int, default=100, help="ONAIL N_pi of the traced iteration")
+    p.add_argument("--precision", default="float32", choices=MATMUL_PRECISIONS)
+    p.add_argument("--compute-dtype", default="float32", choices=COMPUTE_DTYPES)
+    p.add_argument("--out", default="benchmarks/results/profile", help="trace folder")
+    p.add_argument("--summarise", metavar="DIR", default=None, help="summarise the trace in DIR instead")
+    p.add_argument("--json", default=None, help="with --summarise: also write the summary here")
+    p.add_argument("--tiny", action="store_true", help="a seconds-long smoke run")
+    args = p.parse_args(argv)
+    if args.summarise:
+        try:
+            out = summarise(args.summarise)
+        except ImportError:  # no xprof here: the trace viewer's JSON still has every device event
+            out = summarise_trace_json(args.summarise)
+        if args.json:
+            _write_json(args.json, out)
+        return out
+    if args.tiny:
+        args.seeds, args.hidden, args.batch_size, args.dataset_size = 2, [16, 16], 16, 500
+        args.critic_steps, args.actor_steps = 2, 4
+    t = time.perf_counter()
+    rec = trace(args)
+    print(f"trace written under {args.out} in {time.perf_counter() - t:.1f} s")
+    return rec
+
+
+if __name__ == "__main__":
+    main()
