@@ -60,7 +60,8 @@ def trace(args) -> dict:
 
 
 CATEGORIES = [  # (category, regex on the op name / expression), first match wins
-    ("matmul", r"dot|gemm|cublas|custom-call|triton_gemm|matmul"),
+    ("matmul", r"dot|gemm|cublas|nvjet|cutlass|custom-call|triton_gemm|matmul"),
+    ("dtype convert", r"convert"),
     ("random bits / sampling", r"threefry|rng|random|iota|gather|dynamic-slice"),
     ("reduction", r"reduce"),
     ("copy / transpose", r"copy|transpose|bitcast"),

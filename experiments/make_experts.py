@@ -95,11 +95,28 @@ def _training_record(params_path: str, env_name: str) -> dict:
     log = os.path.join(os.path.dirname(params_path), f"{env_name}_{rec.get('trainer', 'sac')}_log.jsonl")
     if os.path.exists(log):
         with open(log) as f:
-            last = json.loads(f.read().strip().splitlines()[-1])
+            lines = [json.loads(line) for line in f.read().strip().splitlines()]
+        last = lines[-1]
         # Older logs did not record their device; they were all made on the CPU.
         rec.update(train_env_steps=last["env_steps"], train_wall_s=last["wall_s"],
-                   train_device=last.get("device", "CPU"))
+                   train_device=last.get("device", "CPU"), train_segments=device_segments(lines))
     return rec
+
+
+def device_segments(log: list[dict]) -> list[dict]:
+    """Consecutive chunks of a training log on the same device, merged: [{device, chunks, env_steps, wall_s}],
+    steps and wall time per segment (a resumed run's log continues the cumulative counts)."""
+    segments, steps, wall = [], 0, 0.0
+    for rec in log:
+        device = rec.get("device", "CPU")
+        d_steps, d_wall = rec["env_steps"] - steps, rec["wall_s"] - wall
+        steps, wall = rec["env_steps"], rec["wall_s"]
+        if segments and segments[-1]["device"] == device:
+            seg = segments[-1]
+            seg.update(chunks=seg["chunks"] + 1, env_steps=seg["env_steps"] + d_steps, wall_s=seg["wall_s"] + d_wall)
+        else:
+            segments.append({"device": device, "chunks": 1, "env_steps": d_steps, "wall_s": d_wall})
+    return segments
 
 
 def _versions() -> dict:

@@ -26,3 +26,16 @@ def test_sac_expert_pipeline_and_regeneration(tmp_path):
     again = data.load(str(regen))
     for a, b in zip(ds.transitions, again.transitions):
         np.testing.assert_array_equal(a, b)
+
+
+def test_training_record_splits_a_resumed_log_by_device():
+    """An expert trained partly on a GPU and resumed on a CPU says how many steps and seconds ran where."""
+    from experiments.make_experts import device_segments
+
+    log = [{"env_steps": 5, "wall_s": 40.0, "device": "H100"}, {"env_steps": 10, "wall_s": 50.0, "device": "H100"},
+           {"env_steps": 15, "wall_s": 900.0, "device": "CPU"}, {"env_steps": 20, "wall_s": 1900.0},
+           {"env_steps": 25, "wall_s": 1910.0, "device": "H100"}]
+    assert device_segments(log) == [
+        {"device": "H100", "chunks": 2, "env_steps": 10, "wall_s": 50.0},
+        {"device": "CPU", "chunks": 2, "env_steps": 10, "wall_s": 1850.0},
+        {"device": "H100", "chunks": 1, "env_steps": 5, "wall_s": 10.0}]
