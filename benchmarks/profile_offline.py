@@ -2,7 +2,8 @@
 program, summarised per XLA op (matmuls, fusions of elementwise work, the optimiser, sampling).
 
     python benchmarks/profile_offline.py --seeds 256 --out benchmarks/results/profile   # on the GPU
-    python benchmarks/profile_offline.py --summarise benchmarks/results/profile         # anywhere, needs xprof
+    python benchmarks/profile_offline.py --seeds 256 --trace-json-only --out DIR        # small enough to copy back
+    python benchmarks/profile_offline.py --summarise benchmarks/results/profile         # anywhere (xprof if installed, else the JSON)
     python benchmarks/profile_offline.py --tiny --out /tmp/profile                      # seconds on a CPU
 
 The first form traces one timed call (after an untimed warm-up) with `jax.profiler` and writes the raw
@@ -55,6 +56,9 @@ def trace(args) -> dict:
            "call_s": untraced_s, "traced_call_s": traced_s, "program_bytes": mem,
            "seed_updates_per_s": steps * args.seeds / untraced_s}
     _write_json(os.path.join(args.out, "run.json"), rec)
+    if args.trace_json_only:  # the raw XSpace is the large file; the trace viewer's JSON suffices for --summarise
+        for path in glob.glob(os.path.join(args.out, "**", "*.xplane.pb"), recursive=True):
+            os.remove(path)
     print(json.dumps(rec))
     return rec
 
@@ -179,6 +183,8 @@ def main(argv=None):
     p.add_argument("--precision", default="float32", choices=MATMUL_PRECISIONS)
     p.add_argument("--compute-dtype", default="float32", choices=COMPUTE_DTYPES)
     p.add_argument("--out", default="benchmarks/results/profile", help="trace folder")
+    p.add_argument("--trace-json-only", action="store_true",
+                   help="keep only the trace viewer's *.trace.json.gz (small enough to copy off a rented machine)")
     p.add_argument("--summarise", metavar="DIR", default=None, help="summarise the trace in DIR instead")
     p.add_argument("--json", default=None, help="with --summarise: also write the summary here")
     p.add_argument("--tiny", action="store_true", help="a seconds-long smoke run")
@@ -186,7 +192,7 @@ def main(argv=None):
     if args.summarise:
         try:
             out = summarise(args.summarise)
-        except ImportError:  # no xprof here: the trace viewer's JSON still has every device event
+        except (ImportError, FileNotFoundError):  # no xprof, or no XSpace: the trace JSON has every device event
             out = summarise_trace_json(args.summarise)
         if args.json:
             _write_json(args.json, out)

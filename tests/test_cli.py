@@ -124,6 +124,21 @@ def test_offline_benchmark_and_roofline_tiny_modes_write_their_tables(tmp_path, 
         assert abs(f[k] - fx[k]) / fx[k] < 0.05
     assert f["policy_forward_per_sample"] == 2 * (27 * 256 + 256 * 256 + 256 * 16)  # hand count, ant dims
     assert f["critic_forward_per_sample"] == 2 * (35 * 256 + 256 * 256 + 256)
+    # with the pi~ tables no step runs pi~ (one forward per batch row in the actor step, two in the critic step)
+    ft = analytic_flops(27, 8, [256, 256], 256, table_rows_per_step=0.0)
+    assert f["actor_step"] - ft["actor_step"] == 256 * f["policy_forward_per_sample"]
+    assert f["critic_step"] - ft["critic_step"] == 2 * 256 * f["policy_forward_per_sample"]
+
+
+def test_profile_tiny_mode_writes_a_trace_it_can_summarise(tmp_path):
+    from benchmarks.profile_offline import main
+
+    rec = main(["--tiny", "--trace-json-only", "--out", str(tmp_path)])
+    assert rec["seed_updates_per_s"] > 0 and rec["steps"] == 6
+    assert json.loads((tmp_path / "run.json").read_text())["phases"] == {"critic": 2, "actor": 4}
+    assert list(tmp_path.rglob("*.trace.json.gz")) and not list(tmp_path.rglob("*.xplane.pb"))
+    out = main(["--summarise", str(tmp_path)])  # the CPU's trace has no device lines, but it must parse
+    assert out["run"]["steps"] == 6
 
 
 def test_online_benchmark_tiny_mode_writes_its_table(tmp_path, capsys):
