@@ -24,7 +24,7 @@ import numpy as np
 
 import nail_jax as nj
 from nail_jax.io import atomic_write_json
-from nail_jax.offline.train import DeviceData, run_iteration, sample_batch, tables_pay_off
+from nail_jax.offline.train import DeviceData, run_iteration, sample_batch, uses_pi_tilde_tables
 from nail_jax.precision import COMPUTE_DTYPES, MATMUL_PRECISIONS, with_matmul_precision
 
 
@@ -202,7 +202,7 @@ def main(argv=None):
                 rows.append(dict(mode="sequential", rate=steps * seeds / total, compile_s=None))
             for r in rows:
                 r.update(algorithm=name, seeds=seeds, peak_bytes=peak_memory_bytes(), precision=args.precision, unroll=1,
-                         pi_tilde_tables=tables_pay_off(alg, d, args.batch_size))
+                         pi_tilde_tables=uses_pi_tilde_tables(alg, d, args.batch_size))
                 report(r)
         if name != "onail":
             continue
@@ -223,7 +223,7 @@ def main(argv=None):
             rate = steps * seeds / float(np.median([run() for _ in range(args.repeats)]))
             report(dict(mode=mode, rate=rate, compile_s=compile_s, program_bytes=mem, algorithm=name, seeds=seeds,
                         peak_bytes=peak_memory_bytes(), precision=precision, unroll=unroll, compute_dtype=dtype,
-                        pi_tilde_tables=tables_pay_off(alg, d, args.batch_size) if tables is None else tables))
+                        pi_tilde_tables=uses_pi_tilde_tables(v_alg, d, args.batch_size, tables)))
     print(f"wrote {args.out}")
     return results
 

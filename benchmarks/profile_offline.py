@@ -3,13 +3,14 @@ program, summarised per XLA op (matmuls, fusions of elementwise work, the optimi
 
     python benchmarks/profile_offline.py --seeds 256 --out benchmarks/results/profile   # on the GPU
     python benchmarks/profile_offline.py --seeds 256 --trace-json-only --out DIR        # small enough to copy back
-    python benchmarks/profile_offline.py --summarise benchmarks/results/profile         # anywhere (xprof if installed, else the JSON)
+    python benchmarks/profile_offline.py --summarise benchmarks/results/profile         # anywhere, no jax needed
     python benchmarks/profile_offline.py --tiny --out /tmp/profile                      # seconds on a CPU
 
-The first form traces one timed call (after an untimed warm-up) with `jax.profiler` and writes the raw
-trace (`*.xplane.pb`) under --out together with the call's wall time. The second reads such a trace with
-xprof's converters (`pip install xprof`) and prints, per op category and for the costliest ops, the device
-time per gradient step: what `benchmarks/roofline.py` cannot see, since it counts only matmul FLOPs.
+The first form traces one timed call (after an untimed warm-up) with `jax.profiler` and writes the trace
+(`*.xplane.pb` for xprof / TensorBoard, and the trace viewer's `*.trace.json.gz`) under --out together with
+the call's wall time. The third reads the JSON and prints, per op category and for the costliest kernels,
+the device time per gradient step: what `benchmarks/roofline.py` cannot see, since it counts only matmul
+FLOPs.
 A measurement, never a test.
 """
 from __future__ import annotations
@@ -23,7 +24,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-# --summarise runs where only xprof is installed (no jax): the library is imported by `trace` alone.
+# --summarise runs where jax is not installed: the library is imported by `trace` alone.
 COMPUTE_DTYPES = ("float32", "bfloat16")
 MATMUL_PRECISIONS = ("default", "float32", "tensorfloat32", "bfloat16")
 
@@ -63,7 +64,7 @@ def trace(args) -> dict:
     return rec
 
 
-CATEGORIES = [  # (category, regex on the op name / expression), first match wins
+CATEGORIES = [  # (category, regex on the kernel / op name), first match wins
     ("matmul", r"dot|gemm|cublas|nvjet|cutlass|custom-call|triton_gemm|matmul"),
     ("dtype convert", r"convert"),
     ("random bits / sampling", r"threefry|rng|random|iota|gather|dynamic-slice"),
@@ -73,62 +74,18 @@ CATEGORIES = [  # (category, regex on the op name / expression), first match win
 ]
 
 
-def categorise(name: str, expression: str = "") -> str:
-    """The CATEGORIES bucket of an HLO op, from its name and expression."""
-    text = f"{name} {expression}".lower()
+def categorise(name: str) -> str:
+    """The CATEGORIES bucket of a kernel or HLO op, from its name."""
     for cat, pat in CATEGORIES:
-        if re.search(pat, text):
+        if re.search(pat, name.lower()):
             return cat
     return "other"
 
 
 def summarise(trace_dir: str, top: int = 25) -> dict:
-    """Per-category and per-op device time of a trace written by `trace`, per gradient step, via xprof."""
-    from xprof.convert import raw_to_tool_data
-
-    paths = sorted(glob.glob(os.path.join(trace_dir, "**", "*.xplane.pb"), recursive=True))
-    if not paths:
-        raise FileNotFoundError(f"no *.xplane.pb under {trace_dir}: run this script without --summarise first")
-    run_path = os.path.join(trace_dir, "run.json")
-    rec = json.load(open(run_path)) if os.path.exists(run_path) else {"steps": 1}
-    data, _ = raw_to_tool_data.xspace_to_tool_data(paths[-1:], "hlo_stats", {})
-    table = json.loads(data)
-    table = table[0] if isinstance(table, list) else table
-    cols = [c["id"] if isinstance(c, dict) else c for c in table["cols"]]
-    rows = [[v["v"] if isinstance(v, dict) else v for v in r["c"]] for r in table["rows"]]
-    col = {c: i for i, c in enumerate(cols)}
-    total_key = next(k for k in ("total_self_time", "total_time") if k in col)
-    name_key = next(k for k in ("hlo_op_name", "op_name") if k in col)
-    expr_key = next((k for k in ("hlo_op_expression", "op_expression") if k in col), None)
-    cat_key = next((k for k in ("category",) if k in col), None)
-    occ_key = next((k for k in ("occurrences",) if k in col), None)
-    steps = rec.get("steps", 1)
-    by_cat, ops = {}, []
-    for r in rows:
-        us = float(r[col[total_key]])
-        expr = str(r[col[expr_key]]) if expr_key else ""
-        cat = categorise(f"{r[col[name_key]]} {r[col[cat_key]] if cat_key else ''}", expr)
-        by_cat[cat] = by_cat.get(cat, 0.0) + us
-        ops.append((us, str(r[col[name_key]]), cat, int(r[col[occ_key]]) if occ_key else None, expr[:160]))
-    total = sum(by_cat.values())
-    out = {"run": rec, "total_device_us": total, "per_step_us": total / steps,
-           "categories": {k: {"us_per_step": v / steps, "fraction": v / total} for k, v in
-                          sorted(by_cat.items(), key=lambda kv: -kv[1])},
-           "top_ops": [{"op": n, "category": c, "us_per_step": us / steps, "fraction": us / total,
-                        "occurrences": o, "expression": e} for us, n, c, o, e in sorted(ops, reverse=True)[:top]]}
-    print(f"{rec.get('device', '?')}: {rec.get('seeds', '?')} seeds, {rec.get('compute_dtype', '?')}, "
-          f"{steps} steps; device time {total / 1e3:.1f} ms, {total / steps:.1f} us per step")
-    for k, v in out["categories"].items():
-        print(f"  {k:<28} {v['us_per_step']:>9.1f} us/step  {100 * v['fraction']:5.1f}%")
-    for o in out["top_ops"]:
-        print(f"  {o['us_per_step']:>8.1f} us/step {100 * o['fraction']:5.1f}%  {o['category']:<26} {o['op']:<28} "
-              f"{o['expression'][:90]}")
-    return out
-
-
-def summarise_trace_json(trace_dir: str, top: int = 25) -> dict:
-    """Device time per gradient step from the trace viewer's events (`*.trace.json.gz`), grouped by device
-    line ("XLA Ops" where the profiler derives it, else the GPU streams' kernels): needs no xprof."""
+    """Device time per gradient step of a trace written by `trace`, from the trace viewer's events
+    (`*.trace.json.gz`), grouped by device line ("XLA Ops" where the profiler derives it, else the GPU
+    streams' kernels), per op category and for the costliest names. Needs neither jax nor xprof."""
     import gzip
 
     paths = sorted(glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"), recursive=True))
@@ -190,10 +147,7 @@ def main(argv=None):
     p.add_argument("--tiny", action="store_true", help="a seconds-long smoke run")
     args = p.parse_args(argv)
     if args.summarise:
-        try:
-            out = summarise(args.summarise)
-        except (ImportError, FileNotFoundError):  # no xprof, or no XSpace: the trace JSON has every device event
-            out = summarise_trace_json(args.summarise)
+        out = summarise(args.summarise)
         if args.json:
             _write_json(args.json, out)
         return out

@@ -46,13 +46,11 @@ def analytic_flops(obs_dim: int, act_dim: int, hidden, batch: int, table_rows_pe
     h = list(hidden)
     f_pi = dense_flops([obs_dim] + h + [2 * act_dim])
     f_q = dense_flops([obs_dim + act_dim] + h + [1])
-    if table_rows_per_step is None:
-        critic = batch * (2 * f_pi + 3 * 3 * f_q)
-        actor = batch * (3 * f_pi + f_pi + 2 * f_q)
-    else:
-        table = table_rows_per_step * f_pi
-        critic = batch * 3 * 3 * f_q + table
-        actor = batch * (3 * f_pi + 2 * f_q) + table
+    tabulated = table_rows_per_step is not None
+    f_pi_tilde = 0 if tabulated else f_pi  # pi~'s forward per batch row, inside the step
+    table = table_rows_per_step * f_pi if tabulated else 0
+    critic = batch * (2 * f_pi_tilde + 3 * 3 * f_q) + table
+    actor = batch * (3 * f_pi + f_pi_tilde + 2 * f_q) + table
     return {"policy_forward_per_sample": f_pi, "critic_forward_per_sample": f_q, "critic_step": critic,
             "actor_step": actor}
 

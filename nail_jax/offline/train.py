@@ -180,6 +180,14 @@ def tables_pay_off(alg: Algorithm, d: DeviceData, batch_size: int) -> bool:
     return alg.steps_per_iteration * batch_size > 2 * d.obs.shape[0] + d.init_obs.shape[0]
 
 
+def uses_pi_tilde_tables(alg: Algorithm, d: DeviceData, batch_size: int, forced: bool | None = None) -> bool:
+    """Whether `run_iteration` tabulates the frozen policy: `forced` if given (and the algorithm has one),
+    else `tables_pay_off`."""
+    if forced is None:
+        return tables_pay_off(alg, d, batch_size)
+    return forced and alg.frozen_policy is not None
+
+
 def run_iteration(alg: Algorithm, state: OfflineState, key: Array, d: DeviceData, batch_size: int,
                   unroll: int = 1, pi_tilde_tables: bool | None = None):
     """One iteration: each phase as a `lax.scan` of its steps (`unroll` steps per loop trip, which lets
@@ -188,11 +196,10 @@ def run_iteration(alg: Algorithm, state: OfflineState, key: Array, d: DeviceData
     For an algorithm with a policy frozen through the iteration (O-NAIL's pi~), its outputs at every dataset
     state are computed once, here, and gathered with each batch: the same values the steps would compute
     (the policy's layers act row by row), without a pi~ forward per step. `pi_tilde_tables` forces this on
-    or off; None (default) decides by `tables_pay_off`.
+    or off; None (default) decides by `tables_pay_off` (see `uses_pi_tilde_tables`).
     Returns the state and the mean loss of each phase."""
-    if pi_tilde_tables is None:
-        pi_tilde_tables = tables_pay_off(alg, d, batch_size)
-    tables = frozen_policy_tables(alg, state, d) if pi_tilde_tables and alg.frozen_policy is not None else None
+    use = uses_pi_tilde_tables(alg, d, batch_size, pi_tilde_tables)
+    tables = frozen_policy_tables(alg, state, d) if use else None
     phase_losses = []
     for phase, k in zip(alg.phases, jax.random.split(key, len(alg.phases))):
         def body(s, kk, phase=phase):
