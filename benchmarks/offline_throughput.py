@@ -69,16 +69,16 @@ def program_memory_bytes(compiled):
 
 
 def make_fused(alg, d: DeviceData, seeds: int, iterations: int, precision: str = "float32", unroll: int = 1,
-               tables: bool | None = None):
+               tables: bool | None = None, cast_frozen: bool = True):
     """Compile the fused path (`iterations` iterations in one call, vmapped over `seeds`, the state donated),
-    with the library's matmul precision, scan unroll and pi~-table options (`run_iteration`'s).
+    with the library's matmul precision, scan unroll, pi~-table and frozen-cast options (`run_iteration`'s).
     Returns (compile_s, run, program_bytes) where run() executes one call to completion and returns its
     seconds."""
     batch = alg.config.batch_size
 
     def run_iterations(state, key):
         def body(s, k):
-            return run_iteration(alg, s, k, d, batch, unroll, tables)[0], None
+            return run_iteration(alg, s, k, d, batch, unroll, tables, cast_frozen)[0], None
         return jax.lax.scan(body, state, jax.random.split(key, iterations))[0]
 
     fn = jax.jit(with_matmul_precision(jax.vmap(run_iterations), precision), donate_argnums=0)
@@ -148,6 +148,9 @@ def main(argv=None):
                    help="extra fused ONAIL rows at the largest seed count, one per scan unroll")
     p.add_argument("--variant-no-tables", action="store_true",
                    help="an extra fused ONAIL row at the largest seed count without the per-iteration pi~ tables")
+    p.add_argument("--variant-cast-per-step", action="store_true",
+                   help="extra fused ONAIL rows, one per --variant-dtypes, with the frozen critic cast to the compute "
+                        "dtype at every actor step instead of once per phase (the library's default)")
     p.add_argument("--out", default="benchmarks/results/offline_throughput.json")
     p.add_argument("--tiny", action="store_true", help="a seconds-long smoke run")
     args = p.parse_args(argv)
@@ -211,19 +214,22 @@ def main(argv=None):
         variants = ([(f"fused precision={p_}", p_, 1, "float32") for p_ in args.variant_precisions]
                     + [(f"fused dtype={t}", "default", 1, t) for t in args.variant_dtypes]
                     + [(f"fused unroll={u}", args.precision, u, "float32") for u in args.variant_unrolls])
-        variants = [v + (None,) for v in variants]
+        variants = [v + (None, True) for v in variants]
         if args.variant_no_tables:
-            variants.append(("fused pi~ tables off", args.precision, 1, "float32", False))
-        for mode, precision, unroll, dtype, tables in variants:
+            variants.append(("fused pi~ tables off", args.precision, 1, "float32", False, True))
+        if args.variant_cast_per_step:
+            variants += [(f"fused dtype={t} cast/step", "default", 1, t, None, False) for t in args.variant_dtypes]
+        for mode, precision, unroll, dtype, tables, cast_frozen in variants:
             v_alg = alg if dtype == "float32" else algorithm(
                 name, args.obs_dim, args.act_dim, args.hidden, args.batch_size, args.critic_steps, args.actor_steps,
                 dtype)
-            compile_s, run, mem = make_fused(v_alg, d, seeds, iterations, precision, unroll, tables)
+            compile_s, run, mem = make_fused(v_alg, d, seeds, iterations, precision, unroll, tables, cast_frozen)
             steps = iterations * alg.steps_per_iteration
             rate = steps * seeds / float(np.median([run() for _ in range(args.repeats)]))
             report(dict(mode=mode, rate=rate, compile_s=compile_s, program_bytes=mem, algorithm=name, seeds=seeds,
                         peak_bytes=peak_memory_bytes(), precision=precision, unroll=unroll, compute_dtype=dtype,
-                        pi_tilde_tables=uses_pi_tilde_tables(v_alg, d, args.batch_size, tables)))
+                        pi_tilde_tables=uses_pi_tilde_tables(v_alg, d, args.batch_size, tables),
+                        cast_frozen_once=cast_frozen))
     print(f"wrote {args.out}")
     return results
 

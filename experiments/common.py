@@ -274,6 +274,50 @@ def setup_offline(algorithm: str, args) -> Experiment:
                       "gradient_steps", summary)
 
 
+class CompiledProgram(NamedTuple):
+    """The compiled vmapped `init` and `chunk` of a program, the carry's sharded shape, and where the
+    compile time went (seconds): tracing and lowering both, then XLA's compiles."""
+
+    init: Any
+    chunk: Any
+    carry_shape: Any
+    lower_s: float
+    total_s: float
+    concurrent: bool
+
+
+def compile_program(program, keys, data, mesh, concurrent: bool | None = None) -> CompiledProgram:
+    """Compile `jax.vmap(program.init)` and `jax.vmap(program.chunk)` (state donated) ahead of time, with
+    every output split over `mesh` along its leading seed axis.
+
+    XLA releases the GIL while it compiles, so the two compiles run in two threads at once
+    (`concurrent`, default: on an accelerator, where the host's cores are otherwise idle; on a CPU they
+    would share the cores with each other and gain nothing). Wall time is then tracing plus the longer
+    compile instead of their sum.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from nail_jax import sharding as sh
+
+    if concurrent is None:
+        concurrent = mesh.devices.flat[0].platform != "cpu"
+    # Every output (carry and metrics) has the seed axis first, so it stays split over the devices.
+    seed_sharding = sh.seed_sharding(mesh)
+    init_fn = jax.jit(jax.vmap(program.init, in_axes=(0, None)), out_shardings=seed_sharding)
+    chunk_fn = jax.jit(jax.vmap(program.chunk, in_axes=(0, None)), donate_argnums=0, out_shardings=seed_sharding)
+    t0 = time.perf_counter()
+    carry_shape = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=seed_sharding),
+                               jax.eval_shape(init_fn, keys, data)[0])
+    lowered = [init_fn.lower(keys, data), chunk_fn.lower(carry_shape, data)]
+    lower_s = time.perf_counter() - t0
+    if concurrent:
+        with ThreadPoolExecutor(len(lowered)) as pool:
+            init_c, chunk_c = pool.map(lambda lo: lo.compile(), lowered)
+    else:
+        init_c, chunk_c = (lo.compile() for lo in lowered)
+    return CompiledProgram(init_c, chunk_c, carry_shape, lower_s, time.perf_counter() - t0, concurrent)
+
+
 def drive(algorithm: str, args, argv, setup) -> int:
     """The shared run loop: compile ahead of time, run chunk by chunk with a progress bar, checkpoint after
     every evaluation, stop cleanly on SIGINT/SIGTERM, resume, and write the outputs."""
@@ -308,17 +352,10 @@ def drive(algorithm: str, args, argv, setup) -> int:
     print(f"{algorithm} on {env_name}: {ds.num_trajectories} demos, {len(ds)} transitions, "
           f"{args.num_seeds} seeds, device {device}" + (f" (seeds sharded over {n_dev} devices)" if n_dev > 1 else ""))
 
-    # Every output (carry and metrics) has the seed axis first, so it stays split over the devices.
-    seed_sharding = sh.seed_sharding(mesh)
-    init_fn = jax.jit(jax.vmap(program.init, in_axes=(0, None)), out_shardings=seed_sharding)
-    chunk_fn = jax.jit(jax.vmap(program.chunk, in_axes=(0, None)), donate_argnums=0, out_shardings=seed_sharding)
-    t0 = time.perf_counter()
-    init_c = init_fn.lower(keys, data).compile()
-    carry_shape = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=seed_sharding),
-                               jax.eval_shape(init_fn, keys, data)[0])
-    chunk_c = chunk_fn.lower(carry_shape, data).compile()
-    compile_s = time.perf_counter() - t0
-    print(f"compiled in {compile_s:.1f} s")
+    compiled = compile_program(program, keys, data, mesh)
+    init_c, chunk_c, carry_shape, compile_s = compiled.init, compiled.chunk, compiled.carry_shape, compiled.total_s
+    print(f"compiled in {compile_s:.1f} s (tracing {compiled.lower_s:.1f} s, then init and chunk "
+          f"{'at once' if compiled.concurrent else 'one after the other'})")
 
     deferred = bool(getattr(program.config, "deferred_eval", False))
     if deferred:  # the policy and evaluation key of every evaluation point, [seeds, ...] each, on the host

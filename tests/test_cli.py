@@ -213,3 +213,31 @@ def test_deferred_eval_cli_fills_every_evaluation_and_survives_resume(tmp_path, 
     assert run("onail", "", ["--resume", str(cut)]) == 0  # reads the saved snapshots back
     assert "in 3 rollouts of 1 points" in capsys.readouterr().out
     assert (cut / "metrics.csv").read_text() == (late / "metrics.csv").read_text()
+
+
+def test_concurrent_compile_gives_the_same_program_and_the_benchmark_times_both(tmp_path, capsys):
+    import jax
+
+    from benchmarks.compile_time import main
+    from experiments import common
+    from nail_jax import sharding as sh
+
+    flags = ["--env=pointmass"] + TINY + ALGO_FLAGS["bc"]
+    args = common.build_parser("bc", "").parse_args(flags)
+    program = common.setup_offline("bc", args).program
+    mesh = sh.seed_mesh(sh.choose_devices(2, None))
+    keys = jax.random.split(jax.random.key(0), 2)
+    outs = []
+    for concurrent in (False, True):
+        c = common.compile_program(program, keys, program.data, mesh, concurrent)
+        assert c.concurrent == concurrent and c.total_s >= c.lower_s > 0
+        carry, _ = c.init(keys, program.data)
+        outs.append(jax.tree.map(np.asarray, c.chunk(carry, program.data)[1]))
+    jax.tree.map(np.testing.assert_array_equal, *outs)
+
+    out = tmp_path / "compile.json"
+    assert main(["--algorithm", "bc", "--variants", "sequential", "concurrent", "--out", str(out), "--"] + flags) == 0
+    rows = json.loads(out.read_text())
+    assert [r["variant"] for r in rows] == ["sequential", "concurrent"]
+    assert all(r["total_s"] > r["lower_s"] > 0 and r["device"] == "CPU" for r in rows)
+    assert "total s" in capsys.readouterr().out

@@ -358,3 +358,29 @@ def test_pi_tilde_tables_give_the_steps_that_recompute_pi_tilde():
     paper = nj.make_algorithm("onail", 11, 3, hidden=(16, 16), batch_size=8)
     assert tables_pay_off(paper, d, 8)
     assert not tables_pay_off(nj.make_algorithm("valuedice", 11, 3, hidden=(16, 16)), d, 8)
+
+
+def test_frozen_critic_cast_once_per_phase_gives_the_per_step_casts_values():
+    """Under bf16 activations O-NAIL's actor phase casts its frozen critic once; the iteration is unchanged
+    (the same rounding), the state keeps its float32 critic, and float32 is untouched."""
+    from benchmarks.offline_throughput import synthetic_data
+    from nail_jax.offline.train import cast_frozen_fields, run_iteration
+
+    d = synthetic_data(300, 11, 3)
+    alg = nj.make_algorithm("onail", 11, 3, hidden=(16, 16), batch_size=8, critic_steps=3, actor_steps=6,
+                            compute_dtype="bfloat16")
+    state, key = alg.init(jax.random.key(0)), jax.random.key(3)
+    actor = alg.phases[1]
+    assert actor.frozen == ("critic_params",) and alg.phases[0].frozen == ()
+    cast, held = cast_frozen_fields(alg, actor, state)
+    assert {x.dtype for x in jax.tree.leaves(cast.critic_params)} == {jnp.dtype(jnp.bfloat16)}
+    assert held["critic_params"] is state.critic_params
+    run = lambda once: jax.jit(lambda s, k: run_iteration(alg, s, k, d, 8, cast_frozen=once))(state, key)
+    (s_once, l_once), (s_step, l_step) = run(True), run(False)
+    np.testing.assert_array_equal(jnp.stack(l_once), jnp.stack(l_step))
+    for a, b in zip(jax.tree.leaves(s_once), jax.tree.leaves(s_step)):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(a, b)
+    f32 = nj.make_algorithm("onail", 11, 3, hidden=(16, 16), batch_size=8, critic_steps=3, actor_steps=6)
+    s32 = f32.init(jax.random.key(0))
+    assert cast_frozen_fields(f32, f32.phases[1], s32) == (s32, {})

@@ -74,6 +74,9 @@ class Phase(NamedTuple):
     name: str
     num_steps: int
     step: Callable[[OfflineState, Batch, Array], tuple[OfflineState, Metrics]]
+    # OfflineState fields the step reads but never updates (O-NAIL's critic during its actor phase). Under
+    # bf16 activations they are cast to bf16 once per phase instead of once per step (see `run_iteration`).
+    frozen: tuple[str, ...] = ()
 
 
 class Algorithm(NamedTuple):

@@ -17,10 +17,10 @@ from nail_jax import data as data_lib
 from nail_jax import envs as envs_lib
 from nail_jax.deferred import run_chunks
 from nail_jax.errors import ConfigError, describe
-from nail_jax.precision import check_matmul_precision, with_matmul_precision
+from nail_jax.precision import check_matmul_precision, network_dtype, with_matmul_precision
 from nail_jax.offline import bc
 from nail_jax.offline.api import ALGORITHMS, make_algorithm
-from nail_jax.offline.common import Algorithm, Batch, FrozenPolicyOutputs, OfflineState, make_config
+from nail_jax.offline.common import Algorithm, Batch, FrozenPolicyOutputs, OfflineState, Phase, make_config
 
 Array = jax.Array
 
@@ -188,15 +188,32 @@ def uses_pi_tilde_tables(alg: Algorithm, d: DeviceData, batch_size: int, forced:
     return forced and alg.frozen_policy is not None
 
 
+def cast_frozen_fields(alg: Algorithm, phase: Phase, state: OfflineState) -> tuple[OfflineState, dict]:
+    """`state` with the phase's `frozen` fields cast to the networks' compute dtype (bf16 under
+    `compute_dtype='bfloat16'`), and the originals to restore after the phase.
+
+    The networks cast their float32 parameters to bf16 at every call; a field the phase never updates
+    can be cast once for all its steps, with the same rounding, so the steps' values are unchanged (on an
+    H100 the per-step cast of O-NAIL's frozen critic was ~10% of an actor step). A no-op in float32.
+    """
+    dtype = network_dtype(getattr(alg.config, "compute_dtype", "float32"))
+    if dtype is None or not phase.frozen:
+        return state, {}
+    held = {f: getattr(state, f) for f in phase.frozen}
+    cast = lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
+    return state.replace(**{f: jax.tree.map(cast, v) for f, v in held.items()}), held
+
+
 def run_iteration(alg: Algorithm, state: OfflineState, key: Array, d: DeviceData, batch_size: int,
-                  unroll: int = 1, pi_tilde_tables: bool | None = None):
+                  unroll: int = 1, pi_tilde_tables: bool | None = None, cast_frozen: bool = True):
     """One iteration: each phase as a `lax.scan` of its steps (`unroll` steps per loop trip, which lets
     XLA fuse across steps and saves loop overhead), then the end-of-iteration hook.
 
     For an algorithm with a policy frozen through the iteration (O-NAIL's pi~), its outputs at every dataset
     state are computed once, here, and gathered with each batch: the same values the steps would compute
     (the policy's layers act row by row), without a pi~ forward per step. `pi_tilde_tables` forces this on
-    or off; None (default) decides by `tables_pay_off` (see `uses_pi_tilde_tables`).
+    or off; None (default) decides by `tables_pay_off` (see `uses_pi_tilde_tables`). `cast_frozen` casts
+    each phase's frozen fields to the compute dtype once per phase (`cast_frozen_fields`).
     Returns the state and the mean loss of each phase."""
     use = uses_pi_tilde_tables(alg, d, batch_size, pi_tilde_tables)
     tables = frozen_policy_tables(alg, state, d) if use else None
@@ -207,8 +224,10 @@ def run_iteration(alg: Algorithm, state: OfflineState, key: Array, d: DeviceData
             s, m = phase.step(s, sample_batch(d, k_b, batch_size, tables), k_s)
             return s, m["loss"]
 
+        state, held = cast_frozen_fields(alg, phase, state) if cast_frozen else (state, {})
         state, ls = jax.lax.scan(body, state, jax.random.split(k, phase.num_steps),
                                  unroll=max(1, min(unroll, phase.num_steps)))
+        state = state.replace(**held)
         phase_losses.append(ls.mean())
     state = alg.end_of_iteration(state)
     return state.replace(step=state.step + alg.steps_per_iteration), phase_losses

@@ -1,0 +1,94 @@
+"""Compile time of a whole CLI program (vmapped `init` and `chunk`, as `experiments.common.drive` compiles
+them), cold, in a fresh process per variant, so no in-memory or persistent cache helps.
+
+    python benchmarks/compile_time.py                      # O-NAIL hopper, 10 seeds: README's compile target
+    python benchmarks/compile_time.py --variants sequential concurrent --out compile.json
+    python benchmarks/compile_time.py --algorithm bc -- --env=pointmass --num-seeds=2   # CLI flags after --
+
+Variants: `sequential` (init, then chunk), `concurrent` (both compiles in two threads; the CLIs' default on
+an accelerator) and, on a GPU, `concurrent` with XLA flags that trade kernel search for compile time
+(`no-autotune`: --xla_gpu_autotune_level=0; `no-triton-gemm`: --xla_gpu_enable_triton_gemm=false). The
+step counts of the default flags are scan lengths, so they do not change what is compiled. A measurement,
+never a test: it prints a table and asserts nothing about time.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+DEFAULT_FLAGS = ["--env=hopper", "--num-seeds=10", "--iterations=2", "--eval-every=1", "--critic-steps=10",
+                 "--actor-steps=10", "--bc-max-steps=100", "--eval-episodes=2", "--episode-length=50"]
+VARIANTS = {  # name: (concurrent, extra XLA_FLAGS)
+    "sequential": (False, ""),
+    "concurrent": (True, ""),
+    "no-autotune": (True, "--xla_gpu_autotune_level=0"),
+    "no-triton-gemm": (True, "--xla_gpu_enable_triton_gemm=false"),
+}
+GPU_ONLY = {"no-autotune", "no-triton-gemm"}
+
+
+def measure(algorithm: str, flags: list[str], concurrent: bool) -> dict:
+    """In this process: build the CLI's program from `flags`, compile it once; lowering and total seconds."""
+    import jax
+
+    from experiments import common
+    from nail_jax import sharding as sh
+
+    if algorithm in ("nail", "airl", "gail"):
+        from experiments import online_common as oc
+        args = oc.build_parser(algorithm, "").parse_args(flags)
+        exp = oc.setup(algorithm, args)
+    else:
+        args = common.build_parser(algorithm, "").parse_args(flags)
+        exp = common.setup_offline(algorithm, args)
+    mesh = sh.seed_mesh(sh.choose_devices(args.num_seeds, args.devices))
+    keys = sh.shard_seeds(jax.random.split(jax.random.key(args.seed), args.num_seeds), mesh)
+    c = common.compile_program(exp.program, keys, sh.replicate(exp.program.data, mesh), mesh, concurrent)
+    return {"lower_s": c.lower_s, "total_s": c.total_s, "device": common.device_name()}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--algorithm", default="onail", help="which CLI's program (onail, valuedice, bc, nail, airl, gail)")
+    p.add_argument("--variants", nargs="+", default=None, choices=sorted(VARIANTS),
+                   help="default: all (the GPU-only ones only on a GPU)")
+    p.add_argument("--out", default=None, help="also write the rows as JSON here")
+    p.add_argument("--child", default=None, help=argparse.SUPPRESS)  # one measurement, in a fresh process
+    p.add_argument("flags", nargs="*", help="the CLI's flags (after --); default: README's compile command")
+    args = p.parse_args(argv)
+    flags = args.flags or DEFAULT_FLAGS
+    if args.child:
+        print("RESULT " + json.dumps(measure(args.algorithm, flags, VARIANTS[args.child][0])), flush=True)
+        return 0
+
+    import jax
+    on_gpu = jax.devices()[0].platform == "gpu"
+    names = args.variants or [v for v in VARIANTS if on_gpu or v not in GPU_ONLY]
+    rows = []
+    print(f"{'variant':<16} {'tracing s':>10} {'total s':>10}   device   (total: tracing, then XLA's compiles)")
+    for name in names:
+        env = dict(os.environ)
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + VARIANTS[name][1]).strip()
+        env["JAX_ENABLE_COMPILATION_CACHE"] = "false"
+        proc = subprocess.run([sys.executable, os.path.abspath(__file__), "--algorithm", args.algorithm,
+                               "--child", name, "--", *flags], env=env, capture_output=True, text=True)
+        lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+        if proc.returncode or not lines:
+            print(f"{name:<16} failed (exit {proc.returncode}): {proc.stderr.strip().splitlines()[-1:]}")
+            continue
+        r = json.loads(lines[-1][len("RESULT "):])
+        rows.append({"variant": name, "xla_flags": VARIANTS[name][1], "algorithm": args.algorithm,
+                     "flags": flags, **r})
+        print(f"{name:<16} {r['lower_s']:>10.1f} {r['total_s']:>10.1f}   {r['device']}", flush=True)
+    if args.out:
+        from nail_jax.io import atomic_write_json
+        atomic_write_json(args.out, rows)
+    return 0 if rows else 1
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    sys.exit(main())
