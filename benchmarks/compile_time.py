@@ -27,15 +27,12 @@ VARIANTS = {  # name: (concurrent, extra XLA_FLAGS)
     "no-autotune": (True, "--xla_gpu_autotune_level=0"),
     "no-triton-gemm": (True, "--xla_gpu_enable_triton_gemm=false"),
 }
-GPU_ONLY = {"no-autotune", "no-triton-gemm"}
+GPU_ONLY = {name for name, (_, flags) in VARIANTS.items() if "--xla_gpu" in flags}
 
 
 def measure(algorithm: str, flags: list[str], concurrent: bool) -> dict:
     """In this process: build the CLI's program from `flags`, compile it once; lowering and total seconds."""
-    import jax
-
     from experiments import common
-    from nail_jax import sharding as sh
 
     if algorithm in ("nail", "airl", "gail"):
         from experiments import online_common as oc
@@ -44,9 +41,8 @@ def measure(algorithm: str, flags: list[str], concurrent: bool) -> dict:
     else:
         args = common.build_parser(algorithm, "").parse_args(flags)
         exp = common.setup_offline(algorithm, args)
-    mesh = sh.seed_mesh(sh.choose_devices(args.num_seeds, args.devices))
-    keys = sh.shard_seeds(jax.random.split(jax.random.key(args.seed), args.num_seeds), mesh)
-    c = common.compile_program(exp.program, keys, sh.replicate(exp.program.data, mesh), mesh, concurrent)
+    mesh, keys, data = common.seed_inputs(args, exp.program)
+    c = common.compile_program(exp.program, keys, data, mesh, concurrent)
     return {"lower_s": c.lower_s, "total_s": c.total_s, "device": common.device_name()}
 
 

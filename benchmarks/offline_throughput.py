@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import platform
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -66,6 +67,17 @@ def program_memory_bytes(compiled):
                    - m.alias_size_in_bytes)
     except Exception:  # not every backend reports it
         return None
+
+
+class Variant(NamedTuple):
+    """One "make it fast" row: `make_fused`'s options, each left at the library's default unless named."""
+
+    mode: str
+    precision: str
+    unroll: int = 1
+    dtype: str = "float32"
+    tables: bool | None = None  # None: the library decides (`uses_pi_tilde_tables`)
+    cast_frozen: bool = True
 
 
 def make_fused(alg, d: DeviceData, seeds: int, iterations: int, precision: str = "float32", unroll: int = 1,
@@ -211,25 +223,26 @@ def main(argv=None):
             continue
         # The "make it fast" knobs, each measured alone against the default row above.
         seeds = max(args.seeds)
-        variants = ([(f"fused precision={p_}", p_, 1, "float32") for p_ in args.variant_precisions]
-                    + [(f"fused dtype={t}", "default", 1, t) for t in args.variant_dtypes]
-                    + [(f"fused unroll={u}", args.precision, u, "float32") for u in args.variant_unrolls])
-        variants = [v + (None, True) for v in variants]
+        variants = ([Variant(f"fused precision={p_}", p_) for p_ in args.variant_precisions]
+                    + [Variant(f"fused dtype={t}", "default", dtype=t) for t in args.variant_dtypes]
+                    + [Variant(f"fused unroll={u}", args.precision, unroll=u) for u in args.variant_unrolls])
         if args.variant_no_tables:
-            variants.append(("fused pi~ tables off", args.precision, 1, "float32", False, True))
+            variants.append(Variant("fused pi~ tables off", args.precision, tables=False))
         if args.variant_cast_per_step:
-            variants += [(f"fused dtype={t} cast/step", "default", 1, t, None, False) for t in args.variant_dtypes]
-        for mode, precision, unroll, dtype, tables, cast_frozen in variants:
-            v_alg = alg if dtype == "float32" else algorithm(
+            variants += [Variant(f"fused dtype={t} cast/step", "default", dtype=t, cast_frozen=False)
+                         for t in args.variant_dtypes]
+        for v in variants:
+            v_alg = alg if v.dtype == "float32" else algorithm(
                 name, args.obs_dim, args.act_dim, args.hidden, args.batch_size, args.critic_steps, args.actor_steps,
-                dtype)
-            compile_s, run, mem = make_fused(v_alg, d, seeds, iterations, precision, unroll, tables, cast_frozen)
+                v.dtype)
+            compile_s, run, mem = make_fused(v_alg, d, seeds, iterations, v.precision, v.unroll, v.tables,
+                                             v.cast_frozen)
             steps = iterations * alg.steps_per_iteration
             rate = steps * seeds / float(np.median([run() for _ in range(args.repeats)]))
-            report(dict(mode=mode, rate=rate, compile_s=compile_s, program_bytes=mem, algorithm=name, seeds=seeds,
-                        peak_bytes=peak_memory_bytes(), precision=precision, unroll=unroll, compute_dtype=dtype,
-                        pi_tilde_tables=uses_pi_tilde_tables(v_alg, d, args.batch_size, tables),
-                        cast_frozen_once=cast_frozen))
+            report(dict(mode=v.mode, rate=rate, compile_s=compile_s, program_bytes=mem, algorithm=name,
+                        seeds=seeds, peak_bytes=peak_memory_bytes(), precision=v.precision, unroll=v.unroll,
+                        compute_dtype=v.dtype, cast_frozen_once=v.cast_frozen,
+                        pi_tilde_tables=uses_pi_tilde_tables(v_alg, d, args.batch_size, v.tables)))
     print(f"wrote {args.out}")
     return results
 

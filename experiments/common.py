@@ -286,6 +286,16 @@ class CompiledProgram(NamedTuple):
     concurrent: bool
 
 
+def seed_inputs(args, program):
+    """(mesh, keys, data) of a CLI run: the devices its --num-seeds seeds are split over (--devices), one PRNG
+    key per seed from --seed, sharded along that mesh, and the program's data replicated on it."""
+    from nail_jax import sharding as sh
+
+    mesh = sh.seed_mesh(sh.choose_devices(args.num_seeds, args.devices))
+    keys = sh.shard_seeds(jax.random.split(jax.random.key(args.seed), args.num_seeds), mesh)
+    return mesh, keys, sh.replicate(program.data, mesh)
+
+
 def compile_program(program, keys, data, mesh, concurrent: bool | None = None) -> CompiledProgram:
     """Compile `jax.vmap(program.init)` and `jax.vmap(program.chunk)` (state donated) ahead of time, with
     every output split over `mesh` along its leading seed axis.
@@ -337,10 +347,8 @@ def drive(algorithm: str, args, argv, setup) -> int:
     if not args.resume:
         prepare_output_dir(out, args.overwrite)
 
-    mesh = sh.seed_mesh(sh.choose_devices(args.num_seeds, args.devices))
+    mesh, keys, data = seed_inputs(args, program)
     n_dev = mesh.devices.size
-    keys = sh.shard_seeds(jax.random.split(jax.random.key(args.seed), args.num_seeds), mesh)
-    data = sh.replicate(program.data, mesh)
     device = device_name() + (f" x{n_dev}" if n_dev > 1 else "")
     command = "python -m experiments." + algorithm + " " + " ".join(shlex.quote(a) for a in argv)
     if not args.resume:

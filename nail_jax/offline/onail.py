@@ -65,6 +65,7 @@ def make_algorithm(config: ONAILConfig, obs_dim: int, act_dim: int) -> Algorithm
     def refresh_pi_tilde(state: OfflineState) -> OfflineState:
         return state.replace(pi_tilde_params=state.policy_params)
 
-    phases = (Phase("critic", config.critic_steps, critic_step), Phase("actor", config.actor_steps, actor_step, frozen=("critic_params",)))
+    phases = (Phase("critic", config.critic_steps, critic_step),
+              Phase("actor", config.actor_steps, actor_step, frozen=("critic_params",)))
     return Algorithm("onail", config, init, phases, refresh_pi_tilde, policy, critic,
                      frozen_policy=lambda s: s.pi_tilde_params)
