@@ -5,8 +5,8 @@ them), cold, in a fresh process per variant, so no in-memory or persistent cache
     python benchmarks/compile_time.py --variants sequential concurrent --out compile.json
     python benchmarks/compile_time.py --algorithm bc -- --env=pointmass --num-seeds=2   # CLI flags after --
 
-Variants: `sequential` (init, then chunk), `concurrent` (both compiles in two threads; the CLIs' default on
-an accelerator) and, on a GPU, `concurrent` with XLA flags that trade kernel search for compile time
+Variants: `sequential` (init, then chunk: the CLIs' default), `concurrent` (both compiles in two threads)
+and, on a GPU, `concurrent` with XLA flags that trade kernel search for compile time
 (`no-autotune`: --xla_gpu_autotune_level=0; `no-triton-gemm`: --xla_gpu_enable_triton_gemm=false). The
 step counts of the default flags are scan lengths, so they do not change what is compiled. A measurement,
 never a test: it prints a table and asserts nothing about time.
@@ -79,9 +79,9 @@ def main(argv=None) -> int:
         rows.append({"variant": name, "xla_flags": VARIANTS[name][1], "algorithm": args.algorithm,
                      "flags": flags, **r})
         print(f"{name:<16} {r['lower_s']:>10.1f} {r['total_s']:>10.1f}   {r['device']}", flush=True)
-    if args.out:
-        from nail_jax.io import atomic_write_json
-        atomic_write_json(args.out, rows)
+        if args.out:  # after every variant, so that a run stopped early keeps what it measured
+            from nail_jax.io import atomic_write_json
+            atomic_write_json(args.out, rows)
     return 0 if rows else 1
 
 

@@ -296,21 +296,20 @@ def seed_inputs(args, program):
     return mesh, keys, sh.replicate(program.data, mesh)
 
 
-def compile_program(program, keys, data, mesh, concurrent: bool | None = None) -> CompiledProgram:
+def compile_program(program, keys, data, mesh, concurrent: bool = False) -> CompiledProgram:
     """Compile `jax.vmap(program.init)` and `jax.vmap(program.chunk)` (state donated) ahead of time, with
     every output split over `mesh` along its leading seed axis.
 
-    XLA releases the GIL while it compiles, so the two compiles run in two threads at once
-    (`concurrent`, default: on an accelerator, where the host's cores are otherwise idle; on a CPU they
-    would share the cores with each other and gain nothing). Wall time is then tracing plus the longer
-    compile instead of their sum.
+    XLA releases the GIL while it compiles, so `concurrent=True` runs the two compiles in two threads at
+    once: wall time is then tracing plus the longer compile instead of their sum. It gained nothing where
+    measured (`benchmarks/compile_time.py`; H100: 80.6 s against 76.1 s sequential, most of it XLA's
+    autotuning, which runs kernels on the one GPU; 2-core CPU: 22.7 s against 24.1 s), so the default
+    is sequential.
     """
     from concurrent.futures import ThreadPoolExecutor
 
     from nail_jax import sharding as sh
 
-    if concurrent is None:
-        concurrent = mesh.devices.flat[0].platform != "cpu"
     # Every output (carry and metrics) has the seed axis first, so it stays split over the devices.
     seed_sharding = sh.seed_sharding(mesh)
     init_fn = jax.jit(jax.vmap(program.init, in_axes=(0, None)), out_shardings=seed_sharding)
@@ -425,6 +424,9 @@ def drive(algorithm: str, args, argv, setup) -> int:
                     snapshots.append((sh.to_host(snap_params(carry)), k_eval))
                     write_snapshot(i + 1, snapshots[-1])  # before the checkpoint that counts it
                 save_checkpoint(i + 1)
+                if is_main:  # the curve so far, readable while it runs and after a kill, without the checkpoint
+                    nio.atomic_write_text(os.path.join(out, "metrics.csv"), metrics_csv(
+                        algorithm, env_name, stack_history(history), *references))
                 step = int(np.max(getattr(m, exp.x_field)))
                 loggers.log(m, step, {} if deferred else {"normalized_score/mean": float(np.nanmean(
                     normalized_score(m.stochastic_return, *references)))})
@@ -448,7 +450,7 @@ def drive(algorithm: str, args, argv, setup) -> int:
     wall_s = prior_wall + time.perf_counter() - t0 - eval_compile_s  # run time: compiles are reported apart
     compile_s += eval_compile_s
 
-    metrics = jax.tree.map(lambda *xs: np.stack(xs, axis=1), *history)  # [seeds, evals]
+    metrics = stack_history(history)
     carry = sh.to_host(carry)
     if is_main:
         write_outputs(out, algorithm, env_name, ds, exp, carry, metrics, wall_s, compile_s, device)
@@ -456,6 +458,11 @@ def drive(algorithm: str, args, argv, setup) -> int:
             import shutil
             shutil.rmtree(snap_dir, ignore_errors=True)
     return 0
+
+
+def stack_history(history: list):
+    """The per-evaluation metric records (each field [seeds]) as one record whose fields are [seeds, evals]."""
+    return jax.tree.map(lambda *xs: np.stack(xs, axis=1), *history)
 
 
 def progress_loss(m) -> dict:

@@ -32,6 +32,9 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--warmup-steps", type=int, default=None,
                    help="vectorised random-action steps that seed the replay buffer (default: one iteration's)")
     p.add_argument("--policy-steps", type=int, default=128, help="SAC gradient steps per iteration")
+    p.add_argument("--bc-steps", type=int, default=0,
+                   help="behavioural-cloning steps on the demonstrations before the first rollout (the paper's "
+                        "remedy for non-overlapping support; needs expert actions)")
     p.add_argument("--disc-steps", type=int, default=8, help="discriminator gradient steps per iteration")
     p.add_argument("--disc-lr", type=float, default=3e-4, help="discriminator learning rate")
     p.add_argument("--batch-size", type=int, default=256, help="SAC and discriminator minibatch size")
@@ -48,6 +51,9 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
                        else "bce: GAIL's JS discriminator; kliep: the f-GAN reverse-KL discriminator")
     if algorithm == "airl":
         p.add_argument("--disentangled", action="store_true", help="nu_bar = f(s) + gamma h(s') - h(s)")
+    p.add_argument("--fixed-horizon", action="store_true",
+                   help="train in environments without early termination (episodes end only at the time limit), "
+                        "so that a negative learned reward cannot be escaped by falling; evaluation keeps it")
     p.add_argument("--eval-every", type=int, default=None, help="iterations between evaluations (default: ~20 in all)")
     p.add_argument("--transfer", action="store_true",
                    help="afterwards, train a fresh policy on the frozen learned reward for as many env steps and "
@@ -71,7 +77,8 @@ def make_config(algorithm: str, args, env_name: str, ds) -> online.OnlineConfig:
         algorithm=algorithm, estimator=getattr(args, "estimator", "bce"), observation=args.observation,
         disentangled=getattr(args, "disentangled", False), iterations=iterations,
         rollout_length=args.rollout_length,
-        warmup_steps=args.rollout_length if args.warmup_steps is None else args.warmup_steps,
+        warmup_steps=args.rollout_length if args.warmup_steps is None else args.warmup_steps, bc_steps=args.bc_steps,
+        fixed_horizon=args.fixed_horizon,
         disc_steps=args.disc_steps, disc_batch_size=args.batch_size, disc_lr=args.disc_lr,
         disc_hidden=tuple(args.hidden), gradient_penalty_weight=args.gradient_penalty, policy_steps=args.policy_steps,
         sac=sac, eval_every=eval_every, eval_episodes=args.eval_episodes, episode_length=int(episode_length),

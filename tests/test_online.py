@@ -153,6 +153,26 @@ def test_airl_needs_expert_actions(pointmass):
         online.make_train(tiny_config("airl", estimator="kliep"), env, nj.load_demos("pointmass"))
 
 
+def test_bc_warm_start_starts_near_the_expert(pointmass):
+    """The first evaluation comes before any imitation step: with a BC warm start the policy already scores
+    close to the expert there (BC solves the point mass), without one near random; pi~ starts as that
+    policy. BC needs the expert's actions."""
+    env, demos = pointmass
+    cfg = tiny_config("nail", iterations=1, eval_every=1, policy_steps=1, disc_steps=1)
+    expert, random_ = demos.metadata["expert_return_mean"], demos.metadata["random_return"]
+    scores = []
+    for bc_steps in (0, 400):
+        carry, m = jax.jit(online.make_train(dataclasses.replace(cfg, bc_steps=bc_steps, bc_lr=1e-3), env,
+                                             demos))(jax.random.key(0))
+        scores.append(float(nj.stats.normalized_score(np.asarray(m.stochastic_return)[0], expert, random_)))
+    assert scores[1] > 0.8 and scores[0] < 0.3, scores
+    demos = nj.Dataset(demos.transitions._replace(action=None), demos.metadata)
+    with pytest.raises(nj.DatasetError):
+        online.make_train(dataclasses.replace(cfg, observation="state", bc_steps=10), env, demos)
+    with pytest.raises(nj.ConfigError, match="bc_steps"):
+        online.make_train(dataclasses.replace(cfg, bc_steps=-1), env, nj.load_demos("pointmass"))
+
+
 def test_true_terminal_observation_reaches_the_buffer_and_the_discriminator():
     """CounterEnv terminates at t = 3: the stored s' of the terminal step must be the real 103, not the
     auto-reset 100, and it must be marked terminated (no bootstrap), not truncated."""
@@ -171,6 +191,24 @@ def test_true_terminal_observation_reaches_the_buffer_and_the_discriminator():
     np.testing.assert_array_equal(nxt[term], 103.0)
     np.testing.assert_array_equal(nxt, cur + 1.0)  # every stored s' is the real successor
     assert not np.asarray(buf.data.truncated[:n]).any()
+
+
+def test_fixed_horizon_trains_without_termination_and_evaluates_with_it():
+    """With fixed_horizon the training episodes of CounterEnv(end=3) run to the time limit (t = 5 here):
+    nothing in the buffer is terminated, the time-limit steps are truncated; the evaluation episode (of
+    reward 1 per step) still ends at the env's own termination, after 3 steps."""
+    env = CounterEnv(end=3)
+    obs = np.stack([np.arange(100.0, 104.0)] * 4)[..., None]
+    demos = nj.data.from_trajectories(obs, np.zeros((4, 3, 1)), terminated_last=np.ones(4, bool))
+    cfg = tiny_config("airl", iterations=1, eval_every=1, rollout_length=7, warmup_steps=0, disc_steps=2,
+                      policy_steps=2, episode_length=5, eval_episodes=1, fixed_horizon=True,
+                      sac=SACConfig(num_envs=2, batch_size=8, buffer_size=64, hidden=(8,)))
+    carry, m = jax.jit(online.make_train(cfg, env, demos))(jax.random.key(0))
+    n = int(carry.sac.buffer.size)
+    data = carry.sac.buffer.data
+    assert not np.asarray(data.terminated[:n]).any()
+    np.testing.assert_array_equal(np.asarray(data.next_obs[:n, 0])[np.asarray(data.truncated[:n])], 105.0)
+    np.testing.assert_array_equal(np.asarray(m.stochastic_return), 3.0)
 
 
 def test_online_cli_writes_outputs_with_reward_transfer(tmp_path):

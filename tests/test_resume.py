@@ -77,6 +77,8 @@ def test_sigterm_checkpoints_and_exits_cleanly(tmp_path, reference):
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert "--resume" in err and not (out / "summary.json").exists()
+    rows = (out / "metrics.csv").read_text().splitlines()  # the partial curve: a header, then seeds x evaluations
+    assert len(rows) >= 1 + 2 * 2 and rows[0].startswith("algorithm,env,seed,eval_index"), rows[:3]
     assert run("onail", "", ["--resume", str(out)]) == 0
     _same_results(reference, out)
 

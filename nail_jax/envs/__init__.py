@@ -99,6 +99,31 @@ def _with_shape_inferred_obs_size(env):
     return ShapeInferredObsSize(env)
 
 
+class WithoutTermination:
+    """`env` with its early termination removed: `done` is always 0, so an episode ends only at the time
+    limit (a fixed horizon, as the `seals` versions of the MuJoCo tasks do for imitation). Rewards,
+    observations and physics are `env`'s own.
+
+    Why: with early termination an agent trained on a learned reward that is negative where it differs
+    from the expert (log q/p~ < 0, AIRL's nu_bar, NAIL's r_lb) gains by ending its episodes at once; the
+    variable horizon leaks that shortcut (on Brax ant, AIRL's episodes shrank to 4-10 steps).
+    """
+
+    def __init__(self, env):
+        self.env = env
+
+    def __getattr__(self, name):  # observation_size, action_size, ...: those of `env`
+        return getattr(self.env, name)
+
+    def reset(self, key: Array):
+        state = self.env.reset(key)
+        return state.replace(done=jnp.zeros_like(state.done))
+
+    def step(self, state, action: Array):
+        nxt = self.env.step(state, action)
+        return nxt.replace(done=jnp.zeros_like(nxt.done))
+
+
 class EvalResult(NamedTuple):
     """Returns of one evaluation: the mean over E episodes of the stochastic and the deterministic (tanh of
     the mean) policy, [] each, and the per-episode returns, [E] each.

@@ -26,6 +26,7 @@ from nail_jax import envs as envs_lib
 from nail_jax import networks
 from nail_jax.deferred import run_chunks
 from nail_jax.errors import ConfigError, describe
+from nail_jax.offline import bc as bc_lib
 from nail_jax.online import observations as obs_lib
 from nail_jax.online.reward_models import RewardModel, Samples, make_reward_model
 from nail_jax.precision import check_matmul_precision, with_matmul_precision
@@ -47,6 +48,14 @@ class OnlineConfig:
     iterations: int = 100
     rollout_length: int = 50  # vectorised env steps per iteration: rollout_length * num_envs transitions
     warmup_steps: int = 50  # vectorised random-action steps that seed the buffer
+    # Behavioural-cloning steps on the demonstrations before the first rollout (0: none). The paper's remedy
+    # for distributions without overlapping support, under which a many-step discriminator gives sharp
+    # boundaries without meaningful gradients (Sec. experiments, "Initialization"); it needs expert actions.
+    bc_steps: int = 0
+    bc_lr: float = 1e-4
+    # Train in `envs.WithoutTermination(env)`: episodes end only at `episode_length`, so a negative learned
+    # reward cannot be escaped by ending the episode. Evaluation still runs `env` itself, termination and all.
+    fixed_horizon: bool = False
     disc_steps: int = 50
     disc_batch_size: int = 256
     disc_lr: float = 3e-4
@@ -116,8 +125,12 @@ def check_config(config: OnlineConfig) -> None:
         v = getattr(config, f)
         if not (isinstance(v, int) and v >= 1):
             raise ConfigError(describe(f, "a positive integer", v, f"pass {f} >= 1"))
-    if not (isinstance(config.warmup_steps, int) and config.warmup_steps >= 0):
-        raise ConfigError(describe("warmup_steps", "a non-negative integer", config.warmup_steps, "pass 0 or more"))
+    for f in ("warmup_steps", "bc_steps"):
+        v = getattr(config, f)
+        if not (isinstance(v, int) and v >= 0):
+            raise ConfigError(describe(f, "a non-negative integer", v, "pass 0 or more"))
+    if config.bc_lr <= 0:
+        raise ConfigError(describe("bc_lr", "a positive learning rate", config.bc_lr, "pass e.g. 1e-4"))
     if config.iterations % config.eval_every:
         raise ConfigError(describe("eval_every", f"a divisor of iterations={config.iterations}", config.eval_every,
                                    "choose iterations as a multiple of eval_every"))
@@ -169,7 +182,7 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
     check_config(config)
     obs_model = obs_lib.make_observation(config.observation)
     # AIRL's logits need log pi~ at the expert's actions; the other methods read them only through o.
-    needs_actions = obs_model.uses_action or config.algorithm == "airl"
+    needs_actions = obs_model.uses_action or config.algorithm == "airl" or (config.bc_steps > 0 and not transfer)
     data_lib.validate(demos, env.observation_size, env.action_size, "demonstrations", require_actions=needs_actions)
     d = expert_data(demos, env.action_size)
     obs_dim, act_dim = env.observation_size, env.action_size
@@ -192,7 +205,8 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
         def log_prior_fn(obs, action, aux):
             return model.log_prior(aux[1], obs, action)
 
-    sac = sac_lib.make_sac(sac_cfg, env, reward_fn, log_prior_fn)
+    train_env = envs_lib.WithoutTermination(env) if config.fixed_horizon else env
+    sac = sac_lib.make_sac(sac_cfg, train_env, reward_fn, log_prior_fn)
     disc_opt = optax.adam(config.disc_lr)
     identity = data_lib.Normalizer(jnp.zeros(obs_dim), jnp.ones(obs_dim))  # the policy sees raw states
     nan = jnp.full((), jnp.nan)
@@ -207,6 +221,19 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
             state = jax.lax.scan(lambda s, _: (sac.collect(s, random_actions=True)[0], None), state, None,
                                  length=config.warmup_steps)[0]
         return state
+
+    def bc_warm_start(params, key, dd: ExpertData):
+        """`bc_steps` Adam steps on the expert's negative log-likelihood -E_q[log pi(a|s)] (bc_nll_loss)."""
+        opt = optax.adam(config.bc_lr)
+
+        def step(c, k):
+            p, o = c
+            i = jax.random.randint(k, (config.sac.batch_size,), 0, dd.obs.shape[0])
+            loss, g = jax.value_and_grad(bc_lib.nll, argnums=1)(policy, p, dd.obs[i], dd.action[i])
+            u, o = opt.update(g, o, p)
+            return (optax.apply_updates(p, u), o), loss
+
+        return jax.lax.scan(step, (params, opt.init(params)), jax.random.split(key, config.bc_steps))[0][0]
 
     def iteration(carry: OnlineCarry, dd: ExpertData):
         k_disc, k_r, k_next = jax.random.split(carry.key, 3)
@@ -251,6 +278,8 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
         k_sac, k_disc, k_eval, k_carry = jax.random.split(key, 4)
         s = fresh_sac(k_sac)
         if frozen is None:
+            if config.bc_steps:  # a key of its own would shift every other draw of the run
+                s = s.replace(policy_params=bc_warm_start(s.policy_params, jax.random.fold_in(k_disc, 1), dd))
             disc_params = model.init(k_disc)
             pi_tilde = s.policy_params
         else:
