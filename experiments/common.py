@@ -426,7 +426,7 @@ def drive(algorithm: str, args, argv, setup) -> int:
                 save_checkpoint(i + 1)
                 if is_main:  # the curve so far, readable while it runs and after a kill, without the checkpoint
                     nio.atomic_write_text(os.path.join(out, "metrics.csv"), metrics_csv(
-                        algorithm, env_name, stack_history(history), *references))
+                        algorithm, env_name, stack_points(history), *references))
                 step = int(np.max(getattr(m, exp.x_field)))
                 loggers.log(m, step, {} if deferred else {"normalized_score/mean": float(np.nanmean(
                     normalized_score(m.stochastic_return, *references)))})
@@ -450,7 +450,7 @@ def drive(algorithm: str, args, argv, setup) -> int:
     wall_s = prior_wall + time.perf_counter() - t0 - eval_compile_s  # run time: compiles are reported apart
     compile_s += eval_compile_s
 
-    metrics = stack_history(history)
+    metrics = stack_points(history)
     carry = sh.to_host(carry)
     if is_main:
         write_outputs(out, algorithm, env_name, ds, exp, carry, metrics, wall_s, compile_s, device)
@@ -460,9 +460,10 @@ def drive(algorithm: str, args, argv, setup) -> int:
     return 0
 
 
-def stack_history(history: list):
-    """The per-evaluation metric records (each field [seeds]) as one record whose fields are [seeds, evals]."""
-    return jax.tree.map(lambda *xs: np.stack(xs, axis=1), *history)
+def stack_points(records: list):
+    """Per-evaluation-point pytrees (each leaf [seeds, ...]) as one pytree whose leaves are [seeds, points,
+    ...]: the metric history, or the policies and keys of deferred evaluation points."""
+    return jax.tree.map(lambda *xs: np.stack(xs, axis=1), *records)
 
 
 def progress_loss(m) -> dict:
@@ -493,12 +494,11 @@ def evaluate_snapshots(program, snapshots, history, mesh):
     group = E if jax.devices()[0].platform != "cpu" else max(1, min(E, CPU_DEFERRED_EVAL_ENVS // per_point))
     n_groups = -(-E // group)
     padded = snapshots + [snapshots[-1]] * (n_groups * group - E)  # the last group is padded with repeats
-    stack = lambda *xs: np.stack(xs, axis=1)  # [seeds, points, ...]
 
     def group_args(g):
         part = padded[g * group:(g + 1) * group]
-        return (sh.shard_seeds(jax.tree.map(stack, *[p for p, _ in part]), mesh),
-                sh.shard_seeds(jax.random.wrap_key_data(stack(*[k for _, k in part])), mesh))
+        return (sh.shard_seeds(stack_points([p for p, _ in part]), mesh),
+                sh.shard_seeds(jax.random.wrap_key_data(stack_points([k for _, k in part])), mesh))
 
     t = time.perf_counter()
     compiled = jax.jit(jax.vmap(lambda p, k: evaluate_points(program, p, k))).lower(*group_args(0)).compile()

@@ -228,8 +228,8 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
 
         def step(c, k):
             p, o = c
-            i = jax.random.randint(k, (config.sac.batch_size,), 0, dd.obs.shape[0])
-            loss, g = jax.value_and_grad(bc_lib.nll, argnums=1)(policy, p, dd.obs[i], dd.action[i])
+            b = _sample(dd, k, config.sac.batch_size)
+            loss, g = jax.value_and_grad(bc_lib.nll, argnums=1)(policy, p, b.obs, b.action)
             u, o = opt.update(g, o, p)
             return (optax.apply_updates(p, u), o), loss
 
