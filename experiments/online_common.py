@@ -54,6 +54,11 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--fixed-horizon", action="store_true",
                    help="train in environments without early termination (episodes end only at the time limit), "
                         "so that a negative learned reward cannot be escaped by falling; evaluation keeps it")
+    if algorithm != "gail":
+        p.add_argument("--entropy-floor", type=_entropy_floor, default="auto" if algorithm == "nail" else "none",
+                       help="keep the policy's entropy above this many nats with a tuned multiplier on -log pi: a "
+                            "number, 'auto' (minus the action dimension) or 'none'; NAIL's unstructured estimator "
+                            "lets the entropy collapse without it")
     p.add_argument("--eval-every", type=int, default=None, help="iterations between evaluations (default: ~20 in all)")
     p.add_argument("--transfer", action="store_true",
                    help="afterwards, train a fresh policy on the frozen learned reward for as many env steps and "
@@ -61,7 +66,16 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     return p
 
 
-def make_config(algorithm: str, args, env_name: str, ds) -> online.OnlineConfig:
+def _entropy_floor(text: str) -> float | str | None:
+    if text in ("auto", "none"):
+        return None if text == "none" else text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of nats, 'auto' or 'none', got {text!r}") from None
+
+
+def make_config(algorithm: str, args, env_name: str, ds, act_dim: int) -> online.OnlineConfig:
     """The `OnlineConfig` of an online CLI run: iterations from --env-steps / (--num-envs x
     --rollout-length), evaluation every --eval-every iterations (default: 20 points).
     """
@@ -71,6 +85,7 @@ def make_config(algorithm: str, args, env_name: str, ds) -> online.OnlineConfig:
     eval_every = args.eval_every or max(1, iterations // 20)
     iterations = max(eval_every, iterations // eval_every * eval_every)
     episode_length = args.episode_length or ds.metadata.get("episode_length") or nj.envs.default_episode_length(env_name)
+    floor = getattr(args, "entropy_floor", None)
     sac = SACConfig(num_envs=args.num_envs, batch_size=args.batch_size, buffer_size=args.buffer_size,
                     gamma=args.gamma, actor_lr=args.actor_lr, critic_lr=args.critic_lr, hidden=tuple(args.hidden))
     return online.OnlineConfig(
@@ -78,7 +93,7 @@ def make_config(algorithm: str, args, env_name: str, ds) -> online.OnlineConfig:
         disentangled=getattr(args, "disentangled", False), iterations=iterations,
         rollout_length=args.rollout_length,
         warmup_steps=args.rollout_length if args.warmup_steps is None else args.warmup_steps, bc_steps=args.bc_steps,
-        fixed_horizon=args.fixed_horizon,
+        fixed_horizon=args.fixed_horizon, entropy_floor=-float(act_dim) if floor == "auto" else floor,
         disc_steps=args.disc_steps, disc_batch_size=args.batch_size, disc_lr=args.disc_lr,
         disc_hidden=tuple(args.hidden), gradient_penalty_weight=args.gradient_penalty, policy_steps=args.policy_steps,
         sac=sac, eval_every=eval_every, eval_episodes=args.eval_episodes, episode_length=int(episode_length),
@@ -90,7 +105,7 @@ def setup(algorithm: str, args) -> Experiment:
     fields (env steps/s, gradient updates/s, reward-transfer returns with --transfer).
     """
     ds, env_name, env = load_dataset(args)
-    config = make_config(algorithm, args, env_name, ds)
+    config = make_config(algorithm, args, env_name, ds, env.action_size)
     program = online.make_program(config, env, ds)
     expert, random_ = ds.metadata.get("expert_return_mean"), ds.metadata.get("random_return")
     print(f"{config.iterations} iterations of {config.env_steps_per_iteration} env steps "

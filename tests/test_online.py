@@ -125,9 +125,10 @@ def test_deferred_evaluation_gives_the_in_loop_returns(pointmass):
 
 
 @pytest.mark.parametrize("kw", [
-    dict(algorithm="nail", estimator="kliep", observation="state_transition", gradient_penalty_weight=1.0),
+    dict(algorithm="nail", estimator="kliep", observation="state_transition", gradient_penalty_weight=1.0,
+         entropy_floor=-1.0),
     dict(algorithm="gail", estimator="kliep", observation="state"),
-], ids=["nail-kliep-transition-gp", "gail-rkl-state-no-actions"])  # (AIRL disentangled: the deferred-eval test)
+], ids=["nail-kliep-transition-gp-floor", "gail-rkl-state-no-actions"])  # (AIRL disentangled: the deferred-eval test)
 def test_online_variants_run_and_stay_finite(kw, pointmass):
     env, demos = pointmass
     if kw.get("observation") == "state":
@@ -136,6 +137,12 @@ def test_online_variants_run_and_stay_finite(kw, pointmass):
     cfg = tiny_config(iterations=4, eval_every=2, **kw)
     carry, m = jax.jit(online.make_train(cfg, env, demos))(jax.random.key(0))
     _assert_finite(carry, m)
+
+
+def test_entropy_floor_is_refused_for_gail(pointmass):
+    env, demos = pointmass
+    with pytest.raises(nj.ConfigError, match="entropy_floor.*GAIL"):
+        online.make_train(tiny_config(algorithm="gail", entropy_floor=-1.0), env, demos)
 
 
 def _assert_finite(carry, m):
@@ -232,3 +239,18 @@ def test_online_cli_writes_outputs_with_reward_transfer(tmp_path):
     act = nj.io.load_policy(str(out / "policy.msgpack"), seed_index=0)
     a = act(np.zeros(4, np.float32), jax.random.key(0))
     assert a.shape == (2,) and np.all(np.abs(a) <= 1)
+
+
+def test_nail_cli_floors_the_entropy_at_minus_the_action_dimension_by_default():
+    from experiments.common import load_dataset
+    from experiments.online_common import build_parser, make_config
+
+    def floor(algorithm, *flags):
+        args = build_parser(algorithm, "").parse_args(["--env=pointmass", *flags])
+        ds, name, env = load_dataset(args)
+        return make_config(algorithm, args, name, ds, env.action_size).entropy_floor
+
+    assert floor("nail") == -2.0 and floor("nail", "--entropy-floor=-0.5") == -0.5
+    assert floor("nail", "--entropy-floor=none") is None and floor("airl") is None
+    with pytest.raises(SystemExit):
+        floor("nail", "--entropy-floor=low")

@@ -2,6 +2,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from flax import struct
 
 import nail_jax as nj
@@ -126,3 +127,31 @@ def test_sac_state_types_are_stable_across_iterations():
     s1, _ = sac.update(sac.collect(s0)[0])
     sig = lambda s: [(x.shape, x.dtype, getattr(x, "weak_type", False)) for x in jax.tree.leaves(s)]
     assert sig(s0) == sig(s1)
+
+
+def test_entropy_floor_holds_the_entropy_against_a_narrow_prior():
+    """With fixed alpha and a log prior, SAC minimises KL(pi || pi~) (zero reward here): a narrow pi~
+    (a Gaussian of std 0.05 at 0) pulls the entropy far below 0. An entropy floor at 0 nats stops it there,
+    with a positive multiplier; without the floor the entropy ends more than a nat lower."""
+    env = nj.envs.make_env("pointmass")
+    log_prior = lambda obs, a, aux: -0.5 * jnp.sum((a / 0.05) ** 2, -1) - jnp.log(0.05 * jnp.sqrt(2 * jnp.pi))
+
+    def final_entropy(floor):
+        cfg = SACConfig(num_envs=4, episode_length=20, batch_size=64, buffer_size=400, updates_per_iteration=50,
+                        hidden=(16,), fixed_alpha=1.0, entropy_floor=floor, init_alpha=0.1, alpha_lr=3e-2,
+                        actor_lr=3e-3, critic_lr=3e-3)
+        sac = make_sac(cfg, env, lambda b, aux: jnp.zeros_like(b.reward), log_prior)
+
+        def run(key):
+            s = jax.lax.scan(lambda s, _: (sac.collect(s, True)[0], None), sac.init(key), None, length=20)[0]
+            return jax.lax.scan(lambda s, _: sac.update(s), s, None, length=12)[1]
+
+        m = jax.jit(run)(jax.random.key(0))
+        return float(m["entropy"][-1]), float(m["alpha"][-1])
+
+    free, alpha_free = final_entropy(None)
+    held, alpha_held = final_entropy(0.0)
+    assert free < -1.0 and alpha_free == 1.0, (free, alpha_free)
+    assert -0.2 < held < 0.2 and alpha_held > 10.0, (held, alpha_held)
+    with pytest.raises(nj.ConfigError, match="entropy_floor"):
+        make_sac(SACConfig(entropy_floor=0.0), env)

@@ -56,6 +56,12 @@ class OnlineConfig:
     # Train in `envs.WithoutTermination(env)`: episodes end only at `episode_length`, so a negative learned
     # reward cannot be escaped by ending the episode. Evaluation still runs `env` itself, termination and all.
     fixed_horizon: bool = False
+    # NAIL / AIRL: keep the policy's entropy above this level with a tuned multiplier on -log pi (None: off).
+    # NAIL's policy step regularises only towards pi~ (KL(pi || pi~)); the entropy is held up by the -log pi~
+    # inside log q/p~, which an unstructured classifier stops representing once pi~ narrows, and then the
+    # entropy collapses (README). The floor is inactive wherever the policy stays above it, e.g. at an expert
+    # whose entropy is higher. GAIL tunes its alpha toward sac.target_entropy instead.
+    entropy_floor: float | None = None
     disc_steps: int = 50
     disc_batch_size: int = 256
     disc_lr: float = 3e-4
@@ -192,8 +198,12 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
                               config.gradient_penalty_weight)
     # NAIL and AIRL solve the entropy-regularised problem E[r - log pi] exactly (alpha = 1); GAIL tunes alpha.
     alpha = config.sac.fixed_alpha if model.entropy_alpha is None else model.entropy_alpha
+    if config.entropy_floor is not None and alpha is None:
+        raise ConfigError(describe("entropy_floor", "None for GAIL, whose alpha is tuned toward sac.target_entropy",
+                                   config.entropy_floor, "set sac.target_entropy instead"))
     sac_cfg = dataclasses.replace(config.sac, episode_length=config.episode_length,
-                                  updates_per_iteration=config.policy_steps, fixed_alpha=alpha)
+                                  updates_per_iteration=config.policy_steps, fixed_alpha=alpha,
+                                  entropy_floor=config.entropy_floor)
     reward_of = model.transfer_reward if transfer else model.reward
 
     def reward_fn(b: Transition, aux):

@@ -3,7 +3,9 @@
 It maximises E[sum_t gamma^t (r_t - alpha log pi(a_t|s_t))]. The reward may be the environment's or a
 function `reward_fn(transition, aux)` of a stored transition and an auxiliary pytree (e.g. a frozen
 discriminator), evaluated when a minibatch is sampled; with `fixed_alpha=1` this is exactly the
-entropy-regularised problem that NAIL's policy step solves (Eq. lb_objective).
+entropy-regularised problem that NAIL's policy step solves (Eq. lb_objective). With a log prior
+log pi~ the bonus becomes -alpha (log pi - log pi~), and `entropy_floor` adds a tuned -beta log pi that keeps
+H(pi) above the floor (a Lagrange multiplier, zero in effect while the entropy is above it).
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ import optax
 from flax import struct
 
 from nail_jax import distributions, networks
+from nail_jax.errors import ConfigError, describe
 from nail_jax.rl import replay
 from nail_jax.rl.vec_env import Transition, VecEnvState, make_vec_env
 
@@ -42,6 +45,10 @@ class SACConfig:
     init_alpha: float = 1.0
     fixed_alpha: float | None = None  # None: tune alpha towards target_entropy
     target_entropy: float | None = None  # None: -act_dim
+    # With fixed_alpha: keep the policy's entropy above this level with a tuned multiplier beta >= 0 on an
+    # extra -beta log pi (held in log_alpha, starting at init_alpha). None: off. NAIL's KL(pi || pi~) term
+    # alone lets the entropy drift down without bound once the estimator stops representing -log pi~.
+    entropy_floor: float | None = None
     reward_scale: float = 1.0
     log_std_max: float = 2.0
 
@@ -87,7 +94,14 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
     policy = networks.rl_policy(config, act_dim)
     critic = networks.QCritic(tuple(config.hidden))
     pi_opt, q_opt, a_opt = optax.adam(config.actor_lr), optax.adam(config.critic_lr), optax.adam(config.alpha_lr)
-    target_entropy = -float(act_dim) if config.target_entropy is None else config.target_entropy
+    floor = config.entropy_floor is not None
+    if floor and config.fixed_alpha is None:
+        raise ConfigError(describe("entropy_floor", "None unless fixed_alpha is set (a tuned alpha already holds "
+                                   "the entropy at target_entropy)", config.entropy_floor,
+                                   "set target_entropy instead, or fix alpha"))
+    target_entropy = config.entropy_floor if floor else (
+        -float(act_dim) if config.target_entropy is None else config.target_entropy)
+    tuned = floor or config.fixed_alpha is None
     vec_reset, vec_step = make_vec_env(env, config.num_envs, config.episode_length)
     q_apply = jax.vmap(critic.apply, in_axes=(0, None, None))  # both critics at once: [2, B]
     capacity = max(config.num_envs, config.buffer_size // config.num_envs * config.num_envs)
@@ -97,7 +111,7 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
         obs, act = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
         pp = policy.init(k_pi, obs)
         qp = jax.vmap(lambda k: critic.init(k, obs, act))(jax.random.split(k_q, 2))
-        alpha0 = config.init_alpha if config.fixed_alpha is None else config.fixed_alpha
+        alpha0 = config.init_alpha if tuned else config.fixed_alpha
         log_alpha = jnp.log(jnp.asarray(alpha0, jnp.float32))  # strongly typed: a weak type would retrace
         example = Transition(jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)), jnp.zeros(1), jnp.zeros((1, obs_dim)),
                              jnp.zeros(1, bool), jnp.zeros(1, bool))
@@ -121,14 +135,18 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
         b: Transition = replay.sample(state.buffer, k_batch, config.batch_size)
         reward = b.reward if reward_fn is None else reward_fn(b, aux)
         reward = config.reward_scale * reward
-        alpha = jnp.exp(state.log_alpha)
+        # alpha weighs [log pi - log pi~]; beta, the entropy floor's multiplier, an extra log pi
+        alpha, beta = (config.fixed_alpha, jnp.exp(state.log_alpha)) if floor else (jnp.exp(state.log_alpha), 0.0)
 
-        # critic: r + gamma (1 - terminated) (min Q'(s', a') - alpha [log pi - log pi~](a'|s')), a' ~ pi
+        def penalty(obs, a, logp):  # alpha [log pi - log pi~](a|s) + beta log pi(a|s)
+            log_ratio = logp if log_prior_fn is None else logp - log_prior_fn(obs, a, aux)
+            return alpha * log_ratio + beta * logp if floor else alpha * log_ratio
+
+        # critic: r + gamma (1 - terminated) (min Q'(s', a') - penalty(s', a')), a' ~ pi
         a_next, _, logp_next = distributions.sample(k_next, *policy.apply(state.policy_params, b.next_obs))
-        if log_prior_fn is not None:
-            logp_next = logp_next - log_prior_fn(b.next_obs, a_next, aux)
         q_next = jnp.min(q_apply(state.target_q_params, b.next_obs, a_next), axis=0)
-        target = reward + config.gamma * (1.0 - b.terminated.astype(jnp.float32)) * (q_next - alpha * logp_next)
+        target = reward + config.gamma * (1.0 - b.terminated.astype(jnp.float32)) * (
+            q_next - penalty(b.next_obs, a_next, logp_next))
         target = jax.lax.stop_gradient(target)
 
         def q_loss(qp):
@@ -142,15 +160,14 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
         def pi_loss(pp):
             a, _, logp = distributions.sample(k_pi, *policy.apply(pp, b.obs))
             q = jnp.min(q_apply(q_params, b.obs, a), axis=0)
-            log_ratio = logp if log_prior_fn is None else logp - log_prior_fn(b.obs, a, aux)
-            return jnp.mean(alpha * log_ratio - q), logp
+            return jnp.mean(penalty(b.obs, a, logp) - q), logp
 
         (pl, logp), pg = jax.value_and_grad(pi_loss, has_aux=True)(state.policy_params)
         upd, pi_opt_state = pi_opt.update(pg, state.policy_opt, state.policy_params)
         policy_params = optax.apply_updates(state.policy_params, upd)
 
         log_alpha, alpha_opt_state = state.log_alpha, state.alpha_opt
-        if config.fixed_alpha is None:
+        if tuned:
             entropy_gap = jax.lax.stop_gradient(jnp.mean(logp) + target_entropy)
             ag = -entropy_gap  # d/dlog_alpha of -log_alpha * (log pi + target_entropy)
             upd, alpha_opt_state = a_opt.update(ag, state.alpha_opt, state.log_alpha)
@@ -159,7 +176,8 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
         target_q = optax.incremental_update(q_params, state.target_q_params, config.tau)
         new = state.replace(policy_params=policy_params, policy_opt=pi_opt_state, q_params=q_params, q_opt=q_opt_state,
                             target_q_params=target_q, log_alpha=log_alpha, alpha_opt=alpha_opt_state)
-        return new, {"q_loss": ql, "pi_loss": pl, "alpha": alpha, "entropy": -jnp.mean(logp)}
+        # "alpha": the whole weight on -log pi (alpha + beta with an entropy floor)
+        return new, {"q_loss": ql, "pi_loss": pl, "alpha": alpha + beta, "entropy": -jnp.mean(logp)}
 
     def update(state: SACState, aux=None) -> tuple[SACState, dict]:
         """`updates_per_iteration` gradient steps on minibatches from the buffer; mean metrics."""
