@@ -13,6 +13,11 @@ Every configuration is one run of the shared CLI driver in OUT/<method>-<env>-<d
 so the grid completes across separate GPU sessions; --time-budget-s stops starting new configurations
 once the budget is spent. Environments without bundled demonstrations are skipped with a warning.
 
+The report keeps its own record, so that results outlive the grid folder (a GPU machine or a fresh checkout
+loses it): every finished configuration's config.json, summary.json and metrics.csv are copied to
+REPORT/runs/<name>/, and a later report reads them back for configurations that are no longer under OUT
+(OUT's copy wins). Rows of the previous REPORT/results.json with neither are carried forward as they are.
+
 Hyperparameters are the paper's (see `experiments.common.PAPER` and the algorithm configs); evaluation is
 the mean of 10 stochastic rollouts, as in the paper.
 """
@@ -30,7 +35,6 @@ import time
 import nail_jax as nj
 from experiments.plot import read_metrics
 from nail_jax import io as nio
-from nail_jax.stats import mean_ci95
 
 METHODS = ("bc", "valuedice", "onail")
 ENVS = ("ant", "hopper", "walker2d", "halfcheetah")
@@ -71,8 +75,8 @@ def configurations(methods, envs, demos, ablation_demos):
 
 def run_grid(args) -> list[dict]:
     """Run every configuration of the grid in order through the CLI driver, skipping finished ones and
-    resuming started ones, until --time-budget-s is spent; returns the names of the finished configurations (those finished
-    earlier included).
+    resuming started ones, until --time-budget-s is spent; returns the names of the finished configurations
+    (those finished earlier included).
     """
     from experiments.common import run
 
@@ -129,6 +133,30 @@ def read_results(root: str) -> list[dict]:
     return rows
 
 
+ARCHIVED = ("config.json", "summary.json", "metrics.csv")
+
+
+def gather_results(root: str, out: str) -> list[dict]:
+    """The report's rows: the finished configurations under `root`, whose small files (`ARCHIVED`) are first
+    copied to out/runs/<name>/; then those archived earlier under out/runs and no longer under `root`; then
+    rows of an earlier out/results.json that have neither (path None: no curves). Sorted by name.
+    """
+    rows = {r["name"]: r for r in read_results(root)}
+    archive = os.path.join(out, "runs")
+    for name, r in rows.items():
+        for f in ARCHIVED:
+            with open(os.path.join(r["path"], f), "rb") as src:
+                nio.atomic_write_bytes(os.path.join(archive, name, f), src.read())
+    for r in read_results(archive):
+        rows.setdefault(r["name"], r)
+    previous = os.path.join(out, "results.json")
+    if os.path.exists(previous):
+        with open(previous) as f:
+            for r in json.load(f):
+                rows.setdefault(r["name"], {**r, "path": None})
+    return [rows[k] for k in sorted(rows)]
+
+
 def _curves(run_dir: str):
     """(gradient steps [E], stochastic returns [seeds, E]) of one finished configuration."""
     m = read_metrics(run_dir, "return_stochastic")
@@ -163,9 +191,10 @@ def comparison_table(rows: list[dict]) -> list[str]:
 def report(root: str, out: str) -> None:
     """docs/results-style outputs: one Figure-1-like PNG per environment, results.json / results.csv, and
     a markdown table of final normalised scores with wall times."""
-    rows = read_results(root)
+    rows = gather_results(root, out)
     if not rows:
-        raise SystemExit(f"error: no finished configurations under {root!r}. Fix: run the grid first.")
+        raise SystemExit(f"error: no finished configurations under {root!r} or {out!r}/runs. Fix: run the grid "
+                         "first.")
     envs = sorted({r["env"] for r in rows})
     for env in envs:
         ks = sorted({r["num_demos"] for r in rows if r["env"] == env})
@@ -173,10 +202,11 @@ def report(root: str, out: str) -> None:
         for ax, k in zip(axes[0], ks):
             sel = [r for r in rows if r["env"] == env and r["num_demos"] == k]
             for r in sel:
-                if r["algorithm"] == "bc":
-                    _, R = _curves(r["path"])
-                    m, h = mean_ci95(R[:, -1])
+                if r["algorithm"] == "bc":  # summary.json's final mean and CI: mean_ci95 of the last evaluation
+                    m, h = r["final_return_mean"], r["final_return_ci95"]
                     ax.axhspan(m - h, m + h, color="C2", alpha=0.3, label="BC 95% CI")
+                    continue
+                if r["path"] is None:  # carried forward from an earlier report: no curves left to draw
                     continue
                 color = {"onail": "C0", "valuedice": "C1"}[r["algorithm"]]
                 ls = ":" if r["variant"] == "few-updates" else "-"

@@ -1,5 +1,6 @@
 """Tiny end-to-end runs of each offline CLI on the CPU, and the CLI's error messages."""
 import json
+import shutil
 import subprocess
 import sys
 
@@ -167,6 +168,16 @@ def test_paper_grid_runs_resumes_per_configuration_and_reports(tmp_path, capsys)
     rows = json.loads((rep / "results.json").read_text())
     assert rows[0]["algorithm"] == "bc" and rows[0]["num_demos"] == 4 and (rep / "pointmass.png").exists()
     assert "| pointmass | 4 | bc | 2 |" in (rep / "results.md").read_text()
+
+    # The report outlives the grid folder: its archived run files and its earlier rows come back.
+    assert (rep / "runs" / "bc-pointmass-4demos" / "metrics.csv").exists()
+    legacy = {**rows[0], "name": "bc-pointmass-16demos", "num_demos": 16, "final_return_mean": -1.5}
+    (rep / "results.json").write_text(json.dumps(rows + [legacy]))
+    shutil.rmtree(out)
+    assert main(["--report-only", "--out", str(out), "--report", str(rep)]) == 0
+    again = {r["name"]: r for r in json.loads((rep / "results.json").read_text())}
+    assert again["bc-pointmass-4demos"] == rows[0] and again["bc-pointmass-16demos"]["final_return_mean"] == -1.5
+    assert "| pointmass | 16 | bc | 2 |" in (rep / "results.md").read_text()
 
 
 def test_paper_comparison_judges_by_non_overlapping_intervals():
