@@ -6,7 +6,8 @@ over the number of parallel environments and of vmapped seeds, with compile time
     python benchmarks/online_throughput.py --tiny            # seconds on a CPU, on the point mass (tests)
 
 Each configuration is also timed as rollout alone (one discriminator and one policy step per iteration),
-which bounds the environment throughput (not in --tiny mode). A measurement, never a test: it asserts nothing about speed.
+which bounds the environment throughput (not in --tiny mode; `--modes full` leaves it out, halving the
+compiles). A measurement, never a test: it asserts nothing about speed.
 """
 from __future__ import annotations
 
@@ -74,6 +75,9 @@ def main(argv=None):
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     p.add_argument("--episode-length", type=int, default=1000)
     p.add_argument("--iterations", type=int, default=10, help="iterations per timed call")
+    p.add_argument("--modes", nargs="+", choices=["full", "rollout"], default=["full", "rollout"],
+                   help="full iterations, and/or rollout alone (one discriminator and one policy step); each "
+                        "mode is a separate compile, so leave `rollout` out where device time is short")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default="benchmarks/results/online_throughput.json")
     p.add_argument("--tiny", action="store_true", help="a seconds-long smoke run on the point mass")
@@ -83,6 +87,7 @@ def main(argv=None):
         args.buffer_size, args.policy_steps, args.disc_steps, args.iterations, args.repeats = 1000, 4, 2, 2, 1
         args.episode_length, args.rollout_length = 20, 4
 
+    modes = ["full"] if args.tiny else args.modes
     env = nj.envs.make_env(args.env, args.backend)
     demos = nj.load_demos(args.env)
     device = jax.devices()[0]
@@ -94,7 +99,7 @@ def main(argv=None):
     for name in args.algorithms:
         for num_envs in args.num_envs:
             for seeds in args.seeds:
-                for rollout_only in (False,) if args.tiny else (False, True):
+                for rollout_only in [m == "rollout" for m in modes]:
                     cfg = make_config(name, num_envs, args, rollout_only)
                     compile_s, sec = time_iterations(cfg, env, demos, seeds, args.repeats)
                     env_steps = seeds * cfg.iterations * cfg.env_steps_per_iteration
