@@ -82,12 +82,12 @@ def main(argv=None):
     p.add_argument("--out", default="benchmarks/results/online_throughput.json")
     p.add_argument("--tiny", action="store_true", help="a seconds-long smoke run on the point mass")
     args = p.parse_args(argv)
+    args.modes = list(dict.fromkeys(args.modes))  # `--modes full full` would compile and time one mode twice
     if args.tiny:
         args.env, args.num_envs, args.seeds, args.hidden, args.batch_size = "pointmass", [4], [2], [16], 32
         args.buffer_size, args.policy_steps, args.disc_steps, args.iterations, args.repeats = 1000, 4, 2, 2, 1
-        args.episode_length, args.rollout_length = 20, 4
+        args.episode_length, args.rollout_length, args.modes = 20, 4, ["full"]
 
-    modes = ["full"] if args.tiny else args.modes
     env = nj.envs.make_env(args.env, args.backend)
     demos = nj.load_demos(args.env)
     device = jax.devices()[0]
@@ -99,7 +99,7 @@ def main(argv=None):
     for name in args.algorithms:
         for num_envs in args.num_envs:
             for seeds in args.seeds:
-                for rollout_only in [m == "rollout" for m in modes]:
+                for rollout_only in [m == "rollout" for m in args.modes]:
                     cfg = make_config(name, num_envs, args, rollout_only)
                     compile_s, sec = time_iterations(cfg, env, demos, seeds, args.repeats)
                     env_steps = seeds * cfg.iterations * cfg.env_steps_per_iteration

@@ -147,8 +147,9 @@ def test_online_benchmark_tiny_mode_writes_its_table(tmp_path, capsys):
 
     out = tmp_path / "online.json"
     main(["--tiny", "--algorithms", "nail", "--seeds", "2", "--out", str(out)])
-    rows = json.loads(out.read_text())["rows"]
-    assert {r["mode"] for r in rows} == {"full"}
+    result = json.loads(out.read_text())
+    rows = result["rows"]
+    assert {r["mode"] for r in rows} == {"full"} and result["args"]["modes"] == ["full"]  # the record says what ran
     assert all(r["env_steps_per_s"] > 0 and r["updates_per_s"] > 0 and r["compile_s"] > 0 for r in rows)
     assert "env steps/s" in capsys.readouterr().out
 
