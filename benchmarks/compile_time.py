@@ -7,7 +7,8 @@ them), cold, in a fresh process per variant, so no in-memory or persistent cache
 
 Variants: `sequential` (init, then chunk: the CLIs' default), `concurrent` (both compiles in two threads)
 and, on a GPU, `concurrent` with XLA flags that trade kernel search for compile time
-(`no-autotune`: --xla_gpu_autotune_level=0; `no-triton-gemm`: --xla_gpu_enable_triton_gemm=false). The
+(`no-autotune`: --xla_gpu_autotune_level=0; `no-triton-gemm`: --xla_gpu_enable_triton_gemm=false;
+`autotune-1`, sequential: --xla_gpu_autotune_level=1, the kernel search without its correctness checks). The
 step counts of the default flags are scan lengths, so they do not change what is compiled. A measurement,
 never a test: it prints a table and asserts nothing about time.
 """
@@ -26,6 +27,9 @@ VARIANTS = {  # name: (concurrent, extra XLA_FLAGS)
     "concurrent": (True, ""),
     "no-autotune": (True, "--xla_gpu_autotune_level=0"),
     "no-triton-gemm": (True, "--xla_gpu_enable_triton_gemm=false"),
+    # Level 1 still times candidate kernels but skips the default level 4's buffer initialisation, its
+    # re-initialisation before each candidate and the check of each against the reference kernel.
+    "autotune-1": (False, "--xla_gpu_autotune_level=1"),
 }
 GPU_ONLY = {name for name, (_, flags) in VARIANTS.items() if "--xla_gpu" in flags}
 
