@@ -227,7 +227,7 @@ def test_deferred_eval_cli_fills_every_evaluation_and_survives_resume(tmp_path, 
     assert (cut / "metrics.csv").read_text() == (late / "metrics.csv").read_text()
 
 
-def test_concurrent_compile_gives_the_same_program_and_the_benchmark_times_both(tmp_path, capsys):
+def test_concurrent_compile_gives_the_same_program_and_the_benchmark_times_the_variants(tmp_path, capsys):
     import jax
 
     from benchmarks.compile_time import main
@@ -248,8 +248,12 @@ def test_concurrent_compile_gives_the_same_program_and_the_benchmark_times_both(
     jax.tree.map(np.testing.assert_array_equal, *outs)
 
     out = tmp_path / "compile.json"
-    assert main(["--algorithm", "bc", "--variants", "sequential", "concurrent", "--out", str(out), "--"] + flags) == 0
+    other = " ".join(["--env=pointmass"] + TINY + ALGO_FLAGS["bc"] + ["--num-seeds=1"])  # last one wins
+    assert main(["--algorithm", "bc", "--variants", "sequential", "autotune-cache",
+                 "--cache-other-flags", other, "--out", str(out), "--"] + flags) == 0
     rows = json.loads(out.read_text())
-    assert [r["variant"] for r in rows] == ["sequential", "concurrent"]
+    assert [r["variant"] for r in rows] == ["sequential", "autotune-cache-fill", "autotune-cache-reuse",
+                                            "autotune-cache-other"]
     assert all(r["total_s"] > r["lower_s"] > 0 and r["device"] == "CPU" for r in rows)
+    assert rows[-1]["flags"] == other.split() and "autotune_cache_dir=" in rows[-1]["xla_flags"]
     assert "total s" in capsys.readouterr().out
