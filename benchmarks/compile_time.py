@@ -1,5 +1,6 @@
 """Compile time of a whole CLI program (vmapped `init` and `chunk`, as `experiments.common.drive` compiles
-them), cold, in a fresh process per variant, so no in-memory or persistent cache helps.
+them), cold, in a fresh process per variant, so no in-memory or persistent cache helps (but the one that
+`autotune-cache` fills on purpose).
 
     python benchmarks/compile_time.py                      # O-NAIL hopper, 10 seeds: README's compile target
     python benchmarks/compile_time.py --variants sequential concurrent --out compile.json
@@ -37,9 +38,9 @@ VARIANTS = {  # name: (concurrent, extra XLA_FLAGS)
     # XLA's autotuning is most of a GPU compile. It keys its results per fusion and device, so a cache
     # filled by one run serves the next, and any other program with the same fusions: the kernels stay
     # the tuned ones, which turning autotuning off would give up.
-    "autotune-cache": (False, ""),
+    "autotune-cache": (False, "--xla_gpu_per_fusion_autotune_cache_dir={cache}"),
 }
-GPU_ONLY = {name for name, (_, flags) in VARIANTS.items() if "--xla_gpu" in flags} | {"autotune-cache"}
+GPU_ONLY = {name for name, (_, flags) in VARIANTS.items() if "--xla_gpu" in flags}
 
 
 def measure(algorithm: str, flags: list[str], concurrent: bool) -> dict:
@@ -100,15 +101,16 @@ def main(argv=None) -> int:
             atomic_write_json(args.out, rows)
 
     for name in names:
-        if name != "autotune-cache":
-            child(name, name, flags, VARIANTS[name][1])
+        xla_flags = VARIANTS[name][1]
+        if "{cache}" not in xla_flags:
+            child(name, name, flags, xla_flags)
             continue
         with tempfile.TemporaryDirectory() as cache:
-            cache_flag = f"--xla_gpu_per_fusion_autotune_cache_dir={cache}"
-            child(name, "autotune-cache-fill", flags, cache_flag)
-            child(name, "autotune-cache-reuse", flags, cache_flag)
+            xla_flags = xla_flags.format(cache=cache)
+            child(name, f"{name}-fill", flags, xla_flags)
+            child(name, f"{name}-reuse", flags, xla_flags)
             if args.cache_other_flags:
-                child(name, "autotune-cache-other", args.cache_other_flags.split(), cache_flag)
+                child(name, f"{name}-other", args.cache_other_flags.split(), xla_flags)
     return 0 if rows else 1
 
 
