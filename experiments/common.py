@@ -39,7 +39,9 @@ def add_shared_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"environment name ({', '.join(nj.envs.ENV_NAMES)}) whose bundled demonstrations to use, "
                         "or a path to a dataset .npz (nail_jax, O-NAIL or ValueDice format)")
     p.add_argument("--num-seeds", type=int, default=10, help="seeds trained in one vmapped call")
-    p.add_argument("--num-demos", type=int, default=None, help="expert trajectories to use (default: all)")
+    p.add_argument("--num-demos", type=int, nargs="+", default=None,
+                   help="expert trajectories to use (default: all). Offline, several numbers (e.g. 1 4 16 50) train "
+                        "one run per number in one compiled call, written to OUTPUT_DIR/<k>demos/")
     p.add_argument("--eval-episodes", type=int, default=10, help="rollouts per evaluation (stochastic and deterministic)")
     p.add_argument("--episode-length", type=int, default=None, help="steps per evaluation rollout (default: the env's, 1000 for Brax)")
     p.add_argument("--backend", default="mjx", help="Brax physics backend")
@@ -240,23 +242,35 @@ class _StopFlag:
             signal.signal(s, h)
 
 
-def load_dataset(args):
-    """(full dataset, selected demos, env name, env), validated against the environment."""
+def load_dataset(args, several: bool = False):
+    """(selected demos, env name, env), validated against the environment. With `several` and more than one
+    --num-demos, the demos are a list with one dataset per number (`member_names` names them)."""
     ds_all, env_name = resolve_dataset(args)
     env = nj.envs.make_env(env_name, args.backend)
     nj.data.validate(ds_all, env.observation_size, env.action_size, name=os.path.basename(args.env))
     if args.num_seeds < 1:
         raise nj.ConfigError(f"num_seeds: expected a positive integer, found {args.num_seeds}. Fix: pass --num-seeds >= 1")
-    ds = ds_all if args.num_demos is None else nj.data.select_trajectories(ds_all, args.num_demos, args.seed)
-    return ds, env_name, env
+    counts = args.num_demos or [None]
+    if len(counts) > 1 and not several:
+        raise nj.ConfigError(f"num_demos: expected one number for this run, found {counts}. Fix: pass one "
+                             "--num-demos (several are taken by the offline CLIs only)")
+    if len(set(counts)) < len(counts):
+        raise nj.ConfigError(f"num_demos: expected distinct numbers, found {counts}. Fix: pass each number once")
+    chosen = [ds_all if k is None else nj.data.select_trajectories(ds_all, k, args.seed) for k in counts]
+    return (chosen if len(chosen) > 1 else chosen[0]), env_name, env
+
+
+def member_names(datasets) -> list[str]:
+    """The run folders' names of a several-dataset run's members, OUTPUT_DIR/<k>demos/, in order."""
+    return [f"{d.num_trajectories}demos" for d in datasets]
 
 
 def setup_offline(algorithm: str, args) -> Experiment:
     """The `Experiment` of an offline CLI run: dataset, evaluation env, config, the chunked program and
     its summary fields (BC return, gradient steps, seed-updates/s, diverged seeds).
     """
-    ds, env_name, env = load_dataset(args)
-    config = make_config(algorithm, args, ds)
+    ds, env_name, env = load_dataset(args, several=True)
+    config = make_config(algorithm, args, ds[0] if isinstance(ds, list) else ds)
     program = nj.make_program(config, ds, env)
 
     def summary(metrics, wall_s, carry):
@@ -286,19 +300,33 @@ class CompiledProgram(NamedTuple):
     concurrent: bool
 
 
+def data_axis(program) -> int | None:
+    """The vmapped axis of the data that `seed_inputs` hands the seeds: None (shared by every seed), or 0 for a
+    program of several datasets (`members`), whose data is repeated per seed."""
+    return 0 if getattr(program, "members", 0) else None
+
+
 def seed_inputs(args, program):
     """(mesh, keys, data) of a CLI run: the devices its --num-seeds seeds are split over (--devices), one PRNG
-    key per seed from --seed, sharded along that mesh, and the program's data replicated on it."""
+    key per seed from --seed, sharded along that mesh, and the program's data replicated on it.
+
+    A program of G datasets (`members`) runs G x --num-seeds rows: member g's seeds are rows
+    g * num_seeds ... (g + 1) * num_seeds - 1, with the same keys as a run of that dataset alone, and its
+    data repeated on each of those rows."""
     from nail_jax import sharding as sh
 
-    mesh = sh.seed_mesh(sh.choose_devices(args.num_seeds, args.devices))
-    keys = sh.shard_seeds(jax.random.split(jax.random.key(args.seed), args.num_seeds), mesh)
-    return mesh, keys, sh.replicate(program.data, mesh)
+    G = max(1, getattr(program, "members", 0))
+    mesh = sh.seed_mesh(sh.choose_devices(G * args.num_seeds, args.devices))
+    keys = jax.random.split(jax.random.key(args.seed), args.num_seeds)
+    if data_axis(program) is None:
+        return mesh, sh.shard_seeds(keys, mesh), sh.replicate(program.data, mesh)
+    rows = jax.tree.map(lambda x: np.repeat(np.asarray(x), args.num_seeds, axis=0), program.data)
+    return mesh, sh.shard_seeds(jax.numpy.concatenate([keys] * G), mesh), sh.shard_seeds(rows, mesh)
 
 
 def compile_program(program, keys, data, mesh, concurrent: bool = False) -> CompiledProgram:
     """Compile `jax.vmap(program.init)` and `jax.vmap(program.chunk)` (state donated) ahead of time, with
-    every output split over `mesh` along its leading seed axis.
+    every output split over `mesh` along its leading seed axis (the data vmapped along `data_axis`).
 
     XLA releases the GIL while it compiles, so `concurrent=True` runs the two compiles in two threads at
     once: wall time is then tracing plus the longer compile instead of their sum. It gained nothing where
@@ -312,8 +340,9 @@ def compile_program(program, keys, data, mesh, concurrent: bool = False) -> Comp
 
     # Every output (carry and metrics) has the seed axis first, so it stays split over the devices.
     seed_sharding = sh.seed_sharding(mesh)
-    init_fn = jax.jit(jax.vmap(program.init, in_axes=(0, None)), out_shardings=seed_sharding)
-    chunk_fn = jax.jit(jax.vmap(program.chunk, in_axes=(0, None)), donate_argnums=0, out_shardings=seed_sharding)
+    axes = (0, data_axis(program))
+    init_fn = jax.jit(jax.vmap(program.init, in_axes=axes), out_shardings=seed_sharding)
+    chunk_fn = jax.jit(jax.vmap(program.chunk, in_axes=axes), donate_argnums=0, out_shardings=seed_sharding)
     t0 = time.perf_counter()
     carry_shape = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=seed_sharding),
                                jax.eval_shape(init_fn, keys, data)[0])
@@ -350,14 +379,18 @@ def drive(algorithm: str, args, argv, setup) -> int:
     n_dev = mesh.devices.size
     device = device_name() + (f" x{n_dev}" if n_dev > 1 else "")
     command = "python -m experiments." + algorithm + " " + " ".join(shlex.quote(a) for a in argv)
+    members = ds if isinstance(ds, list) else [ds]
+    run_config = {
+        "algorithm": algorithm, "env": env_name, "dataset": args.env, "num_seeds": args.num_seeds,
+        "num_demos": [d.num_trajectories for d in members] if len(members) > 1 else ds.num_trajectories,
+        "seed": args.seed, "backend": args.backend, "device": device, "num_devices": n_dev,
+        "command": command, "argv": argv, "train_config": exp.train_config}
     if not args.resume:
-        nio.atomic_write_json(os.path.join(out, "config.json"), {
-            "algorithm": algorithm, "env": env_name, "dataset": args.env, "num_seeds": args.num_seeds,
-            "num_demos": ds.num_trajectories, "seed": args.seed, "backend": args.backend, "device": device,
-            "num_devices": n_dev,
-            "command": command, "argv": argv, "train_config": exp.train_config})
-    print(f"{algorithm} on {env_name}: {ds.num_trajectories} demos, {len(ds)} transitions, "
-          f"{args.num_seeds} seeds, device {device}" + (f" (seeds sharded over {n_dev} devices)" if n_dev > 1 else ""))
+        nio.atomic_write_json(os.path.join(out, "config.json"), run_config)
+    print(f"{algorithm} on {env_name}: " + ", ".join(f"{d.num_trajectories} demos ({len(d)} transitions)"
+                                                     for d in members) +
+          f"; {args.num_seeds} seeds{' each' if len(members) > 1 else ''}, device {device}" +
+          (f" (seeds sharded over {n_dev} devices)" if n_dev > 1 else ""))
 
     compiled = compile_program(program, keys, data, mesh)
     init_c, chunk_c, carry_shape, compile_s = compiled.init, compiled.chunk, compiled.carry_shape, compiled.total_s
@@ -373,7 +406,7 @@ def drive(algorithm: str, args, argv, setup) -> int:
         snap_dir = os.path.join(out, "eval_snapshots")
         snap_path = lambda i: os.path.join(snap_dir, f"{i:05d}.msgpack")
         snap_template = (jax.eval_shape(snap_params, carry_shape),
-                         jax.ShapeDtypeStruct((args.num_seeds, 2), np.uint32))
+                         jax.ShapeDtypeStruct((keys.shape[0], 2), np.uint32))
 
         def write_snapshot(i, snap):
             if is_main:
@@ -409,7 +442,7 @@ def drive(algorithm: str, args, argv, setup) -> int:
 
     from nail_jax.loggers import Loggers
 
-    references = ds.metadata.get("expert_return_mean"), ds.metadata.get("random_return")
+    references = members[0].metadata.get("expert_return_mean"), members[0].metadata.get("random_return")
     loggers = Loggers(out, args.tensorboard and is_main, args.wandb and is_main, exp.train_config,
                       f"{algorithm}-{env_name}")
     stop = _StopFlag().install()
@@ -445,15 +478,20 @@ def drive(algorithm: str, args, argv, setup) -> int:
         loggers.close()
     eval_compile_s = 0.0
     if deferred:
-        history, eval_compile_s = evaluate_snapshots(program, snapshots, history, mesh)
+        history, eval_compile_s = evaluate_snapshots(program, snapshots, history, mesh, data)
     jax.block_until_ready(carry)
     wall_s = prior_wall + time.perf_counter() - t0 - eval_compile_s  # run time: compiles are reported apart
     compile_s += eval_compile_s
 
     metrics = stack_points(history)
     carry = sh.to_host(carry)
+    if is_main and len(members) == 1:
+        write_outputs(out, algorithm, env_name, ds, exp, carry, metrics, wall_s, compile_s, device,
+                      program.normalizer)
+    elif is_main:
+        write_member_outputs(out, algorithm, env_name, members, exp, carry, metrics, wall_s, compile_s, device,
+                             run_config)
     if is_main:
-        write_outputs(out, algorithm, env_name, ds, exp, carry, metrics, wall_s, compile_s, device)
         if deferred:  # their returns are in metrics.csv and the final policy in policy.msgpack
             import shutil
             shutil.rmtree(snap_dir, ignore_errors=True)
@@ -482,10 +520,11 @@ def progress_loss(m) -> dict:
 CPU_DEFERRED_EVAL_ENVS = 400
 
 
-def evaluate_snapshots(program, snapshots, history, mesh):
+def evaluate_snapshots(program, snapshots, history, mesh, data):
     """Fill the returns of every evaluation point (NaN under `deferred_eval`) from batched rollouts of their
     policies: [seeds, points] environments at once (on a CPU, groups of points of at most
-    CPU_DEFERRED_EVAL_ENVS environments, all run by one compiled program)."""
+    CPU_DEFERRED_EVAL_ENVS environments, all run by one compiled program). `data` is the seeds' data as
+    `seed_inputs` gives it."""
     from nail_jax import sharding as sh
     from nail_jax.deferred import evaluate_points
 
@@ -501,12 +540,13 @@ def evaluate_snapshots(program, snapshots, history, mesh):
                 sh.shard_seeds(jax.random.wrap_key_data(stack_points([k for _, k in part])), mesh))
 
     t = time.perf_counter()
-    compiled = jax.jit(jax.vmap(lambda p, k: evaluate_points(program, p, k))).lower(*group_args(0)).compile()
+    rollout = jax.vmap(lambda p, k, d: evaluate_points(program, p, k, d), in_axes=(0, 0, data_axis(program)))
+    compiled = jax.jit(rollout).lower(*group_args(0), data).compile()
     compile_s = time.perf_counter() - t
     t = time.perf_counter()
     outs = []
     for g in range(n_groups):
-        outs.append([np.asarray(x) for x in compiled(*group_args(g))])
+        outs.append([np.asarray(x) for x in compiled(*group_args(g), data)])
         if n_groups > 1:
             print(f"  evaluation points {g * group + 1}-{min(E, (g + 1) * group)} of {E} done "
                   f"({time.perf_counter() - t:.0f} s)", flush=True)
@@ -542,9 +582,35 @@ def metrics_csv(algorithm: str, env_name: str, metrics, expert, random_) -> str:
     return rows.getvalue()
 
 
-def write_outputs(out, algorithm, env_name, ds, exp: Experiment, carry, metrics, wall_s, compile_s, device):
+def write_member_outputs(out, algorithm, env_name, members, exp: Experiment, carry, metrics, wall_s, compile_s,
+                         device, run_config: dict) -> None:
+    """The outputs of a run of several datasets: each member's complete run folder OUTPUT_DIR/<k>demos/
+    (its config.json, then `write_outputs` on its rows of the carry and metrics), and OUTPUT_DIR/summary.json
+    with every member's score. Wall and compile time are those of the one call that trained them all."""
+    names = member_names(members)
+    S = metrics.stochastic_return.shape[0] // len(members)
+    scores = {}
+    for g, (name, ds) in enumerate(zip(names, members)):
+        rows = lambda tree: jax.tree.map(lambda x: x[g * S:(g + 1) * S], tree)
+        path = os.path.join(out, name)
+        os.makedirs(path, exist_ok=True)
+        nio.atomic_write_json(os.path.join(path, "config.json"), {
+            **run_config, "num_demos": ds.num_trajectories, "member_of": out, "members": names})
+        summary = write_outputs(path, algorithm, env_name, ds, exp, rows(carry), rows(metrics), wall_s, compile_s,
+                                device, exp.program.normalizer[g], {"member_of": out, "members": names})
+        scores[name] = {k: summary[k] for k in ("num_demos", "normalized_score", "normalized_score_ci95",
+                                                "final_return_mean", "final_return_ci95")}
+    nio.atomic_write_json(os.path.join(out, "summary.json"), {
+        "algorithm": algorithm, "env": env_name, "members": scores, "num_seeds": S, "wall_time_s": wall_s,
+        "compile_time_s": compile_s, "device": device,
+        "seed_updates_per_s": float(np.asarray(metrics.gradient_steps)[:, -1].sum() / wall_s)})
+
+
+def write_outputs(out, algorithm, env_name, ds, exp: Experiment, carry, metrics, wall_s, compile_s, device,
+                  normalizer, extra: dict | None = None) -> dict:
     """Write a finished run's outputs, each atomically: metrics.csv, curve.png, summary.json (returns,
-    normalised score with 95% CI, wall and compile time, device) and policy.msgpack.
+    normalised score with 95% CI, wall and compile time, device, and `extra`) and policy.msgpack, whose
+    states are standardised by `normalizer`. Returns the summary.
     """
     expert = ds.metadata.get("expert_return_mean")
     random_ = ds.metadata.get("random_return")
@@ -562,7 +628,7 @@ def write_outputs(out, algorithm, env_name, ds, exp: Experiment, carry, metrics,
 
     program = exp.program
     policy = program.algorithm.policy
-    nio.save_policy(os.path.join(out, "policy.msgpack"), program.policy_params(carry), program.normalizer,
+    nio.save_policy(os.path.join(out, "policy.msgpack"), program.policy_params(carry), normalizer,
                     policy.act_dim, policy.hidden, {"num_seeds": int(S), "env": env_name,
                                                     "log_std_max": float(policy.log_std_max)})
     norm = normalized_score(final, expert, random_)
@@ -578,7 +644,9 @@ def write_outputs(out, algorithm, env_name, ds, exp: Experiment, carry, metrics,
     summary.update(exp.summary(metrics, wall_s, carry))
     if exp.finish is not None:
         summary.update(exp.finish(carry, out))
+    summary.update(extra or {})
     nio.atomic_write_json(os.path.join(out, "summary.json"), summary)
     print(f"final return {final_mean:.2f} +- {final_ci:.2f} (95% CI over {S} seeds); normalised score "
           f"{summary['normalized_score']:.3f}; run {wall_s:.1f} s + compile {compile_s:.1f} s on {device}")
     print(f"wrote {out}/{{config.json, metrics.csv, curve.png, summary.json, policy.msgpack}}")
+    return summary

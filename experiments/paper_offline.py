@@ -13,6 +13,13 @@ Every configuration is one run of the shared CLI driver in OUT/<method>-<env>-<d
 so the grid completes across separate GPU sessions; --time-budget-s stops starting new configurations
 once the budget is spent. Environments without bundled demonstrations are skipped with a warning.
 
+With --group-demos (the default) the pending numbers of demos of one method and environment train in one
+compiled call (`python -m experiments.onail --num-demos 16 50 ...`, their datasets padded and stacked,
+every member's seeds vmapped together, each member trained as it would be alone): one compile instead of
+one per configuration, and 20-40 seeds per step instead of 10, which a GPU runs at a higher rate. The call
+lives in OUT/groups/<method>-<env>-<k1>-<k2>...demos/; its members' run folders are moved to their
+configurations' folders when it finishes.
+
 The report keeps its own record, so that results outlive the grid folder (a GPU machine or a fresh checkout
 loses it): every finished configuration's config.json, summary.json and metrics.csv are copied to
 REPORT/runs/<name>/, and a later report reads them back for configurations that are no longer under OUT
@@ -73,16 +80,15 @@ def configurations(methods, envs, demos, ablation_demos):
                 yield f"onail-{env}-{k}demos-few-updates", "onail", env, k, "onail-few-updates"
 
 
-def run_grid(args) -> list[dict]:
-    """Run every configuration of the grid in order through the CLI driver, skipping finished ones and
-    resuming started ones, until --time-budget-s is spent; returns the names of the finished configurations
-    (those finished earlier included).
-    """
-    from experiments.common import run
+def pending_runs(args):
+    """The grid's runs still to do, in order: (name, cli module, env, numbers of demos, variant, folder).
 
-    done = []
-    t_start = time.perf_counter()
+    A configuration started alone (its folder holds config.json) resumes alone. With --group-demos the
+    others of one method, variant and environment form one run of several datasets (`--num-demos K1 K2 ...`,
+    one compiled call for all of them) in OUT/groups/<method>-<env>-<K1>-<K2>...demos[-variant]/, whose
+    members are moved to their configurations' folders when it finishes."""
     ablation_demos = args.ablation_demos if args.ablation else []
+    groups = {}
     for name, module, env, k, variant in configurations(args.methods, args.envs, args.num_demos, ablation_demos):
         if env != "pointmass" and not os.path.exists(nj.data.bundled_path(env)):
             print(f"skip {name}: no bundled demonstrations for {env!r} (train them with "
@@ -90,7 +96,55 @@ def run_grid(args) -> list[dict]:
             continue
         out = os.path.join(args.out, name)
         if os.path.exists(os.path.join(out, "summary.json")):
-            done.append(name)
+            continue
+        if not args.group_demos or os.path.exists(os.path.join(out, "config.json")):
+            groups[name] = (name, module, env, [k], variant, out)
+            continue
+        group = groups.setdefault((module, env, variant), [module, env, [], variant])
+        group[2].append(k)
+    for key, g in groups.items():
+        if isinstance(key, str):
+            yield g
+            continue
+        module, env, ks, variant = g
+        suffix = "-few-updates" if variant == "onail-few-updates" else ""
+        if len(ks) == 1:
+            name = f"{module}-{env}-{ks[0]}demos{suffix}"
+            yield name, module, env, ks, variant, os.path.join(args.out, name)
+        else:
+            name = f"{module}-{env}-{'-'.join(map(str, ks))}demos{suffix}"
+            yield name, module, env, ks, variant, os.path.join(args.out, "groups", name)
+
+
+def collect_members(group_dir: str, root: str, module: str, env: str, ks, suffix: str) -> list[str]:
+    """Move a finished several-dataset run's member folders (group_dir/<k>demos) to their configurations'
+    folders under `root`; returns their names."""
+    names = []
+    for k in ks:
+        name = f"{module}-{env}-{k}demos{suffix}"
+        src, dst = os.path.join(group_dir, f"{k}demos"), os.path.join(root, name)
+        if os.path.isdir(src):
+            if os.path.isdir(dst):  # an unfinished earlier start of the same configuration (no summary.json)
+                import shutil
+                shutil.rmtree(dst)
+            os.replace(src, dst)
+        names.append(name)
+    return names
+
+
+def run_grid(args) -> list[dict]:
+    """Run the grid's pending runs in order through the CLI driver (`pending_runs`), resuming started ones,
+    until --time-budget-s is spent; returns the names of the configurations this call finished.
+    """
+    from experiments.common import run
+
+    done = []
+    t_start = time.perf_counter()
+    for name, module, env, ks, variant, out in list(pending_runs(args)):
+        suffix = "-few-updates" if variant == "onail-few-updates" else ""
+        several = len(ks) > 1
+        if several and os.path.exists(os.path.join(out, "summary.json")):  # finished; its members not moved yet
+            done += collect_members(out, args.out, module, env, ks, suffix)
             continue
         if args.time_budget_s is not None and time.perf_counter() - t_start > args.time_budget_s:
             print(f"time budget of {args.time_budget_s:.0f} s spent; stopping before {name} "
@@ -99,15 +153,15 @@ def run_grid(args) -> list[dict]:
         if os.path.exists(os.path.join(out, "config.json")):
             argv = ["--resume", out]
         else:
-            argv = [f"--env={env}", f"--num-demos={k}", f"--num-seeds={args.num_seeds}", f"--seed={args.seed}",
-                    f"--output-dir={out}"] + (["--deferred-eval"] if args.deferred_eval else []) + \
-                PRESETS[args.preset][variant] + args.extra
+            argv = [f"--env={env}", "--num-demos", *map(str, ks), f"--num-seeds={args.num_seeds}",
+                    f"--seed={args.seed}", f"--output-dir={out}"] + \
+                (["--deferred-eval"] if args.deferred_eval else []) + PRESETS[args.preset][variant] + args.extra
         print(f"== {name}: python -m experiments.{module} {' '.join(argv)}", flush=True)
         rc = run(module, "", argv)
         if rc != 0:
             print(f"{name} stopped with exit status {rc}; rerun to resume it", file=sys.stderr)
             return done
-        done.append(name)
+        done += collect_members(out, args.out, module, env, ks, suffix) if several else [name]
     return done
 
 
@@ -129,7 +183,8 @@ def read_results(root: str) -> list[dict]:
                      "normalized_score": s["normalized_score"], "normalized_score_ci95": s["normalized_score_ci95"],
                      "final_return_mean": s["final_return_mean"], "final_return_ci95": s["final_return_ci95"],
                      "wall_time_s": s["wall_time_s"], "compile_time_s": s["compile_time_s"], "device": s["device"],
-                     "command": c["command"], "path": os.path.join(root, name)})
+                     "shared_by": len(s.get("members", [name])), "command": c["command"],
+                     "path": os.path.join(root, name)})
     return rows
 
 
@@ -226,9 +281,10 @@ def report(root: str, out: str) -> None:
              "|---|---|---|---|---|---|---|"]
     for r in sorted(table, key=lambda r: (r["env"], r["num_demos"], r["algorithm"], r["variant"])):
         meth = r["algorithm"] + (" (N_π/N_Q = 1/5)" if r["variant"] == "few-updates" else "")
+        shared = r.get("shared_by", 1)  # one call trained several numbers of demos: its times are theirs together
         lines.append(f"| {r['env']} | {r['num_demos']} | {meth} | {r['num_seeds']} | {r['normalized_score']:.3f} ± "
-                     f"{r['normalized_score_ci95']:.3f} | {r['wall_time_s']:.0f} s / {r['compile_time_s']:.0f} s | "
-                     f"{r['device']} |")
+                     f"{r['normalized_score_ci95']:.3f} | {r['wall_time_s']:.0f} s / {r['compile_time_s']:.0f} s"
+                     f"{f' (one call for {shared})' if shared > 1 else ''} | {r['device']} |")
     lines += ["", *comparison_table(table)]
     nio.atomic_write_text(os.path.join(out, "results.md"), "\n".join(lines) + "\n")
     buf = io.StringIO()
@@ -259,6 +315,9 @@ def main(argv=None) -> int:
     p.add_argument("--no-deferred-eval", dest="deferred_eval", action="store_false",
                    help="evaluate inside the training loop (default: every evaluation point after training, in "
                         "one batched rollout: the same returns, and on a GPU about 11 s saved per evaluation)")
+    p.add_argument("--group-demos", action=argparse.BooleanOptionalAction, default=True,
+                   help="train the pending numbers of demos of one method and environment in one compiled call "
+                        "(their seeds vmapped together: fewer compiles, and more seeds per step fill a GPU)")
     p.add_argument("--time-budget-s", type=float, default=None, help="start no configuration after this long")
     p.add_argument("--report", metavar="DIR", default=None, help="write figures and tables to DIR after the grid")
     p.add_argument("--report-only", action="store_true", help="only write the --report from finished runs")
@@ -282,7 +341,7 @@ def main(argv=None) -> int:
             for k, v in saved.items():
                 jax.config.update(k, v)
             compilation_cache.reset_cache()
-        print(f"{len(done)} configurations finished under {args.out}")
+        print(f"{len(done)} configurations finished under {args.out} by this call")
     if args.report or args.report_only:
         report(args.out, args.report or os.path.join(args.out, "report"))
     return 0

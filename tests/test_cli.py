@@ -170,6 +170,22 @@ def test_paper_grid_runs_resumes_per_configuration_and_reports(tmp_path, capsys)
     assert rows[0]["algorithm"] == "bc" and rows[0]["num_demos"] == 4 and (rep / "pointmass.png").exists()
     assert "| pointmass | 4 | bc | 2 |" in (rep / "results.md").read_text()
 
+    # Two pending numbers of demos train in one call (--group-demos, the default): 1 and 2 here, next to 4.
+    capsys.readouterr()
+    grouped = argv[:8] + ["1", "2", "4"] + argv[9:]
+    assert main(grouped) == 0
+    assert "== bc-pointmass-1-2demos: python -m experiments.bc --env=pointmass --num-demos 1 2 " in \
+        capsys.readouterr().out
+    for k in (1, 2):  # each member is a complete run folder of its own configuration
+        s = json.loads((out / f"bc-pointmass-{k}demos" / "summary.json").read_text())
+        assert s["num_demos"] == k and s["members"] == ["1demos", "2demos"] and s["num_seeds"] == 2
+        assert (out / f"bc-pointmass-{k}demos" / "metrics.csv").exists()
+    assert (out / "bc-pointmass-4demos" / "summary.json").stat().st_mtime == mtime
+    assert main(grouped + ["--report", str(rep)]) == 0
+    assert "| pointmass | 2 | bc | 2 |" in (rep / "results.md").read_text()
+    assert "(one call for 2)" in (rep / "results.md").read_text()
+    rows = [r for r in json.loads((rep / "results.json").read_text()) if r["num_demos"] == 4]
+
     # The report outlives the grid folder: its archived run files and its earlier rows come back.
     assert (rep / "runs" / "bc-pointmass-4demos" / "metrics.csv").exists()
     legacy = {**rows[0], "name": "bc-pointmass-16demos", "num_demos": 16, "final_return_mean": -1.5}

@@ -232,6 +232,33 @@ def test_make_train_vmap_equals_single_seed(pointmass):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
+def test_several_datasets_in_one_program_train_each_as_alone(pointmass):
+    """make_train over datasets of 2 and 6 demonstrations (padded, stacked) gives each member the run it
+    would have alone: the same BC warm start (its own validation rows), steps, losses and returns."""
+    ds6, env = pointmass
+    ds2 = nj.data.select_trajectories(ds6, 2, seed=1)
+    cfg = _tiny_config("onail")
+    key = jax.random.key(4)
+    program = nj.make_program(cfg, [ds2, ds6], env)
+    assert program.members == 2 and program.data.obs.shape[0] == 2 and len(program.normalizer) == 2
+    np.testing.assert_array_equal(program.data.num_train, [nj.make_program(cfg, d, env).data.obs.shape[0]
+                                                           for d in (ds2, ds6)])
+    s_both, m_both = jax.jit(nj.make_train(cfg, [ds2, ds6], env))(key)
+    assert m_both.stochastic_return.shape == (2, 3)
+    for g, d in enumerate((ds2, ds6)):
+        s, m = jax.jit(nj.make_train(cfg, d, env))(key)
+        np.testing.assert_array_equal(m_both.gradient_steps[g], m.gradient_steps)  # same early stop
+        # Not the actor loss: it holds the critic's output bias, which the shift-invariant DV loss leaves
+        # to Adam's normalised rounding noise (0.015 apart here), while no gradient of the policy sees it.
+        for field in ("bc_val_nll", "critic_loss", "stochastic_return", "deterministic_return"):
+            np.testing.assert_allclose(getattr(m_both, field)[g], getattr(m, field), rtol=1e-4, atol=1e-4,
+                                       err_msg=field)
+        for a, b in zip(jax.tree.leaves(s_both.policy_params), jax.tree.leaves(s.policy_params)):
+            np.testing.assert_allclose(a[g], b, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ConfigError, match="batch_size: expected at most"):
+        nj.make_program(_tiny_config("onail", algo=nj.ONAILConfig(batch_size=500)), [ds2, ds6], env)
+
+
 @pytest.mark.parametrize("algorithm", ["bc", "valuedice"])
 def test_make_train_runs_each_algorithm(pointmass, algorithm):
     ds, env = pointmass

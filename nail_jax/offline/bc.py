@@ -35,9 +35,12 @@ def make_optimizer(config: BCConfig) -> optax.GradientTransformation:
     return optax.adam(config.lr)
 
 
-def nll(policy: networks.TanhGaussianPolicy, params, obs, action) -> jax.Array:
-    """Mean negative log-likelihood -E[log pi(a|s)] of actions [B, A] at states [B, S]."""
-    return losses.bc_nll_loss(distributions.log_prob(action, *policy.apply(params, obs)))
+def nll(policy: networks.TanhGaussianPolicy, params, obs, action, num_rows=None) -> jax.Array:
+    """Mean negative log-likelihood -E[log pi(a|s)] of actions [B, A] at states [B, S]; with `num_rows`
+    (a count, possibly traced) over the first `num_rows` rows only, the rest being padding."""
+    lp = distributions.log_prob(action, *policy.apply(params, obs))
+    weights = None if num_rows is None else (jnp.arange(lp.shape[0]) < num_rows).astype(lp.dtype)
+    return losses.bc_nll_loss(lp, weights)
 
 
 def make_algorithm(config: BCConfig, obs_dim: int, act_dim: int) -> Algorithm:
@@ -75,9 +78,10 @@ def init_early_stopping(train: OfflineState) -> EarlyStoppingState:
                               jnp.zeros((), bool), jnp.zeros((), jnp.int32))
 
 
-def make_block(alg: Algorithm, sample_batch, val_obs, val_action):
+def make_block(alg: Algorithm, sample_batch, val_obs, val_action, num_val=None):
     """One validation block: `eval_interval_steps` BC steps (skipped once stopped), then a validation
-    check that keeps the best parameters. `sample_batch(key) -> Batch` samples on device."""
+    check that keeps the best parameters. `sample_batch(key) -> Batch` samples on device; `num_val` (None:
+    all) is how many leading validation rows are real (see `nll`)."""
     config: BCConfig = alg.config
     step = alg.phases[0].step
 
@@ -90,7 +94,7 @@ def make_block(alg: Algorithm, sample_batch, val_obs, val_action):
         trained, _ = jax.lax.scan(body, es.train, jax.random.split(key, config.eval_interval_steps))
         # A stopped seed keeps its state; the select costs one pass over the parameters.
         train = jax.tree.map(lambda new, old: jnp.where(es.stopped, old, new), trained, es.train)
-        val = nll(alg.policy, train.policy_params, val_obs, val_action)
+        val = nll(alg.policy, train.policy_params, val_obs, val_action, num_val)
         improved = (val < es.best_val_nll) & ~es.stopped
         best = jax.tree.map(lambda new, old: jnp.where(improved, new, old), train.policy_params, es.best_params)
         since = jnp.where(improved, 0, es.checks_since_best + jnp.where(es.stopped, 0, 1))

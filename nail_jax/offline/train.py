@@ -60,7 +60,13 @@ class TrainConfig:
 
 
 class DeviceData(NamedTuple):
-    """Normalised expert arrays on the device."""
+    """Normalised expert arrays on the device, and the normaliser the evaluation applies to env states.
+
+    The counts are None for one dataset (every row is used). Datasets of different sizes (numbers of
+    demonstrations, `stack_device_data`) are padded to the longest and stacked along a leading member axis;
+    their counts then say how many leading rows are real, so that minibatches and the validation NLL use
+    those only and every member trains as it would alone.
+    """
 
     obs: Array  # [N, S]
     action: Array  # [N, A]
@@ -69,6 +75,11 @@ class DeviceData(NamedTuple):
     init_obs: Array  # [M, S]
     val_obs: Array  # [V, S]
     val_action: Array  # [V, A]
+    obs_mean: Array | None = None  # [S], the training split's statistics (evaluation normalises env states)
+    obs_std: Array | None = None  # [S]
+    num_train: Array | None = None  # [] int32: real rows of obs / action / next_obs / terminated
+    num_init: Array | None = None  # [] int32: real rows of init_obs
+    num_val: Array | None = None  # [] int32: real rows of val_obs / val_action
 
 
 class EvalMetrics(NamedTuple):
@@ -122,9 +133,13 @@ class TrainProgram(NamedTuple):
     algorithm: Algorithm
     config: TrainConfig
 
-    evaluate: Callable[[Any, Array], tuple[Array, Array]]  # (policy params, key) -> (stochastic, deterministic) return
+    # (policy params, key, data) -> (stochastic, deterministic) return; data gives the observation normaliser
+    evaluate: Callable[[Any, Array, DeviceData], tuple[Array, Array]]
     init_eval_key: Callable[[Array], Array]  # the evaluation key `init(key)` uses
     chunk_eval_key: Callable[[Carry], Array]  # the evaluation key `chunk(carry)` uses
+    # 0: one dataset. G > 0: `data` stacks G datasets along a leading member axis (`stack_device_data`) and
+    # `normalizer` is a tuple of their G normalisers; init and chunk take one member's data.
+    members: int = 0
 
     def policy_params(self, carry: Carry):
         return carry.state.best_params if self.config.algorithm == "bc" else carry.state.policy_params
@@ -144,16 +159,45 @@ def prepare_data(config: TrainConfig, dataset: data_lib.Dataset) -> tuple[Device
         init_obs=f32(norm.normalize(data_lib.initial_states(train_ds, config.init_states))),
         val_obs=f32(norm.normalize(val_ds.transitions.obs)),
         val_action=f32(val_ds.transitions.action),
+        obs_mean=f32(norm.mean),
+        obs_std=f32(norm.std),
     )
     return dd, norm
+
+
+def stack_device_data(members: list[DeviceData]) -> DeviceData:
+    """Several datasets' `DeviceData` (e.g. 1, 4, 16 and 50 demonstrations of one environment) as one, each
+    array padded with zeros to the longest member's rows and stacked along a new leading member axis [G, ...],
+    with each member's real row counts set, so that one program can vmap over members as over seeds."""
+    counts = {"num_train": "obs", "num_init": "init_obs", "num_val": "val_obs"}
+
+    def pad(x, n):
+        return jnp.concatenate([x, jnp.zeros((n - x.shape[0],) + x.shape[1:], x.dtype)]) if x.shape[0] < n else x
+
+    fields = {}
+    for f in DeviceData._fields:
+        if f in counts:
+            fields[f] = jnp.asarray([getattr(m, counts[f]).shape[0] for m in members], jnp.int32)
+        elif f in ("obs_mean", "obs_std"):
+            fields[f] = jnp.stack([getattr(m, f) for m in members])
+        else:
+            n = max(getattr(m, f).shape[0] for m in members)
+            fields[f] = jnp.stack([pad(getattr(m, f), n) for m in members])
+    return DeviceData(**fields)
+
+
+def real_rows(d: DeviceData, field: str) -> Array | int:
+    """How many leading rows of `field`'s arrays are real: the count of a stacked member, else all of them."""
+    count = {"obs": d.num_train, "init_obs": d.num_init, "val_obs": d.num_val}[field]
+    return getattr(d, field).shape[0] if count is None else count
 
 
 def sample_batch(d: DeviceData, key: Array, batch_size: int, tables: FrozenPolicyOutputs | None = None) -> Batch:
     """A uniform minibatch, drawn on the device (with replacement); with `tables` (the frozen policy's
     outputs at every dataset state, from `frozen_policy_tables`) the batch also carries their rows."""
     k1, k2 = jax.random.split(key)
-    i = jax.random.randint(k1, (batch_size,), 0, d.obs.shape[0])
-    j = jax.random.randint(k2, (batch_size,), 0, d.init_obs.shape[0])
+    i = jax.random.randint(k1, (batch_size,), 0, real_rows(d, "obs"))
+    j = jax.random.randint(k2, (batch_size,), 0, real_rows(d, "init_obs"))
     pi_tilde = None
     if tables is not None:
         rows = lambda t, r: (t[0][r], t[1][r])
@@ -234,7 +278,11 @@ def run_iteration(alg: Algorithm, state: OfflineState, key: Array, d: DeviceData
 
 
 def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> TrainProgram:
-    """Build the init/chunk functions of an experiment; `make_train` fuses them into `train(key)`."""
+    """Build the init/chunk functions of an experiment; `make_train` fuses them into `train(key)`.
+
+    `dataset` may be a list of datasets of one environment (say 1, 4, 16 and 50 demonstrations): the
+    program's data then stacks them (`members`), so that one compiled program trains every member's seeds
+    at once, each member as it would train alone (its own minibatches, validation split and normaliser)."""
     algo_config = config.resolved_algo()
     check_matmul_precision(config.matmul_precision)
     for field in ("iterations", "eval_every", "eval_episodes", "episode_length", "scan_unroll"):
@@ -244,30 +292,42 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
     if config.iterations % config.eval_every:
         raise ConfigError(describe("eval_every", f"a divisor of iterations={config.iterations}", config.eval_every,
                                    "choose iterations as a multiple of eval_every"))
-    data_lib.validate(dataset, getattr(env, "observation_size", None), getattr(env, "action_size", None))
-    d, norm = prepare_data(config, dataset)
-    obs_dim, act_dim = dataset.obs_dim, dataset.act_dim
+    datasets = list(dataset) if isinstance(dataset, (list, tuple)) else [dataset]
+    if not datasets:
+        raise ConfigError(describe("dataset", "a dataset or a non-empty list of them", "an empty list",
+                                   "pass at least one dataset"))
+    prepared = []
+    for ds in datasets:
+        data_lib.validate(ds, getattr(env, "observation_size", datasets[0].obs_dim),
+                          getattr(env, "action_size", datasets[0].act_dim))
+        prepared.append(prepare_data(config, ds))
+    obs_dim, act_dim = datasets[0].obs_dim, datasets[0].act_dim
     batch_size = algo_config.batch_size
-    if batch_size > d.obs.shape[0]:
-        raise ConfigError(describe("batch_size", f"at most the {d.obs.shape[0]} training transitions", batch_size,
+    smallest = min(dd.obs.shape[0] for dd, _ in prepared)
+    if batch_size > smallest:
+        raise ConfigError(describe("batch_size", f"at most the {smallest} training transitions", batch_size,
                                    "lower batch_size or use more demonstrations"))
+    if isinstance(dataset, (list, tuple)):
+        d, norm = stack_device_data([dd for dd, _ in prepared]), tuple(n for _, n in prepared)
+    else:
+        (d, norm), = prepared
     alg = make_algorithm(config.algorithm, obs_dim, act_dim, config=algo_config)
     bc_alg = alg if config.algorithm == "bc" else make_algorithm("bc", obs_dim, act_dim, config=config.bc)
-    norm_dev = data_lib.Normalizer(jnp.asarray(norm.mean), jnp.asarray(norm.std))
     nan = jnp.full((), jnp.nan)
 
-    def evaluate(params, key):
+    def evaluate(params, key, dd: DeviceData):
         if env is None:
             return nan, nan
-        r = envs_lib.evaluate(env, alg.policy_apply, params, norm_dev, key, config.eval_episodes,
-                              config.episode_length)
+        r = envs_lib.evaluate(env, alg.policy_apply, params, data_lib.Normalizer(dd.obs_mean, dd.obs_std), key,
+                              config.eval_episodes, config.episode_length)
         return r.stochastic_return, r.deterministic_return
 
-    def evaluate_in_loop(params, key):
-        return (nan, nan) if config.deferred_eval else evaluate(params, key)
+    def evaluate_in_loop(params, key, dd):
+        return (nan, nan) if config.deferred_eval else evaluate(params, key, dd)
 
     def bc_block_fn(dd: DeviceData):
-        return bc.make_block(bc_alg, lambda k: sample_batch(dd, k, config.bc.batch_size), dd.val_obs, dd.val_action)
+        return bc.make_block(bc_alg, lambda k: sample_batch(dd, k, config.bc.batch_size), dd.val_obs, dd.val_action,
+                             dd.num_val)
 
     def bc_fit(key, dd: DeviceData):
         k_init, k_run = jax.random.split(key)
@@ -275,8 +335,8 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
         es, _ = jax.lax.scan(bc_block_fn(dd), es, jax.random.split(k_run, bc.num_blocks(config.bc)))
         return es
 
-    def metrics(steps, params, key, critic_loss=nan, actor_loss=nan, val=nan, diverged=None):
-        r_s, r_d = evaluate_in_loop(params, key)
+    def metrics(dd, steps, params, key, critic_loss=nan, actor_loss=nan, val=nan, diverged=None):
+        r_s, r_d = evaluate_in_loop(params, key, dd)
         return EvalMetrics(jnp.asarray(steps, jnp.int32), r_s, r_d, critic_loss, actor_loss, val, diverged)
 
     if config.algorithm == "bc":
@@ -285,7 +345,7 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
             k_init, k_eval, k_carry = jax.random.split(key, 3)
             es = bc.init_early_stopping(bc_alg.init(k_init))
             zero, healthy = jnp.zeros((), jnp.int32), jnp.full((), -1, jnp.int32)
-            return Carry(es, k_carry, zero, healthy), metrics(0, es.best_params, k_eval, diverged=healthy)
+            return Carry(es, k_carry, zero, healthy), metrics(dd, 0, es.best_params, k_eval, diverged=healthy)
 
         def chunk(carry: Carry, dd):
             k_next, k_run, k_eval = jax.random.split(carry.key, 3)
@@ -298,7 +358,7 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
                 return guard(es, new, div, es.steps_taken, ok), val
 
             (es, div), _ = jax.lax.scan(body, (carry.state, carry.diverged_at), jax.random.split(k_run, config.eval_every))
-            m = metrics(es.steps_taken, es.best_params, k_eval, val=es.best_val_nll, diverged=div)
+            m = metrics(dd, es.steps_taken, es.best_params, k_eval, val=es.best_val_nll, diverged=div)
             return Carry(es, k_next, carry.bc_steps, div), m
 
     else:
@@ -311,7 +371,7 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
             else:
                 state, steps, val = alg.init(k_init), jnp.zeros((), jnp.int32), nan
             healthy = jnp.full((), -1, jnp.int32)
-            return Carry(state, k_carry, steps, healthy), metrics(steps, state.policy_params, k_eval, val=val,
+            return Carry(state, k_carry, steps, healthy), metrics(dd, steps, state.policy_params, k_eval, val=val,
                                                                   diverged=healthy)
 
         def chunk(carry: Carry, dd):
@@ -329,7 +389,8 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
 
             (state, div), ls = jax.lax.scan(body, (carry.state, carry.diverged_at),
                                             jax.random.split(k_run, config.eval_every))
-            m = metrics(carry.bc_steps + state.step, state.policy_params, k_eval, ls[-1, 0], ls[-1, -1], diverged=div)
+            m = metrics(dd, carry.bc_steps + state.step, state.policy_params, k_eval, ls[-1, 0], ls[-1, -1],
+                        diverged=div)
             return Carry(state, k_next, carry.bc_steps, div), m
 
     # The keys the evaluations inside init / chunk draw (their splits above), for deferred evaluation.
@@ -338,7 +399,8 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
     init = with_matmul_precision(init, config.matmul_precision)
     chunk = with_matmul_precision(chunk, config.matmul_precision)
     return TrainProgram(init, chunk, config.iterations // config.eval_every, d, norm, alg, config,
-                        with_matmul_precision(evaluate, config.matmul_precision), init_eval_key, chunk_eval_key)
+                        with_matmul_precision(evaluate, config.matmul_precision), init_eval_key, chunk_eval_key,
+                        len(datasets) if isinstance(dataset, (list, tuple)) else 0)
 
 
 def make_train(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Callable:
@@ -346,17 +408,23 @@ def make_train(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Call
 
     `metrics` is an `EvalMetrics` with a leading axis of 1 + iterations / eval_every evaluation points
     (the first right after the BC warm start). `jax.jit(jax.vmap(train))(keys)` runs one seed per key;
-    seed i of a vmapped run equals seed i run alone. The dataset is closed over as device constants; the
-    CLIs use `make_program` instead, which passes it as an argument.
+    seed i of a vmapped run equals seed i run alone. Given a list of G datasets, every output gains a
+    member axis [G, ...] after the seed axis. The dataset is closed over as device constants; the CLIs use
+    `make_program` instead, which passes it as an argument.
     """
     program = make_program(config, dataset, env)
 
     deferred = config.deferred_eval and env is not None
 
-    def train(key: Array):
-        carry, m0 = program.init(key, program.data)
-        carry, metrics = run_chunks(program, key, carry, m0, deferred)
+    def train_one(key: Array, data: DeviceData):
+        carry, m0 = program.init(key, data)
+        carry, metrics = run_chunks(program, key, carry, m0, deferred, data)
         return carry.state, metrics
+
+    def train(key: Array):
+        if program.members:  # one run per stacked dataset, all with this key
+            return jax.vmap(train_one, in_axes=(None, 0))(key, program.data)
+        return train_one(key, program.data)
 
     train.program = program
     return train

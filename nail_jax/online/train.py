@@ -169,7 +169,7 @@ class OnlineProgram(NamedTuple):
     config: OnlineConfig
     reward_model: RewardModel
     iteration: Callable  # (carry, data) -> (carry, stats): one iteration without evaluation (benchmarks)
-    evaluate: Callable  # (policy params, key) -> (stochastic, deterministic) return
+    evaluate: Callable  # (policy params, key, data) -> (stochastic, deterministic) return; data unused
     init_eval_key: Callable  # the evaluation key `init(key)` uses
     chunk_eval_key: Callable  # the evaluation key `chunk(carry)` uses
 
@@ -221,7 +221,7 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
     identity = data_lib.Normalizer(jnp.zeros(obs_dim), jnp.ones(obs_dim))  # the policy sees raw states
     nan = jnp.full((), jnp.nan)
 
-    def evaluate(params, key):
+    def evaluate(params, key, dd=None):  # dd, the expert data, is unused: the policy sees raw states
         r = envs_lib.evaluate(env, policy.apply, params, identity, key, config.eval_episodes, config.episode_length)
         return r.stochastic_return, r.deterministic_return
 
@@ -317,7 +317,7 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
 def _fuse(program: OnlineProgram) -> Callable:
     def run(key, frozen=None):
         carry, m0 = program.init(key, program.data, frozen)
-        return run_chunks(program, key, carry, m0, program.config.deferred_eval)
+        return run_chunks(program, key, carry, m0, program.config.deferred_eval, program.data)
 
     return run
 
