@@ -69,15 +69,22 @@ PRESETS = {
 }
 
 
+def config_name(module: str, env: str, demos, variant: str) -> str:
+    """The folder name of a configuration, e.g. onail-hopper-16demos[-few-updates], or with several numbers
+    of demos that of their joint run, e.g. onail-hopper-16-50demos."""
+    ks = "-".join(map(str, demos)) if isinstance(demos, (list, tuple)) else str(demos)
+    return f"{module}-{env}-{ks}demos" + ("-few-updates" if variant == "onail-few-updates" else "")
+
+
 def configurations(methods, envs, demos, ablation_demos):
     """(name, cli_module, env, num_demos, variant) of every configuration, in running order; the O-NAIL
     few-updates ablation runs at the numbers of demos in `ablation_demos`."""
     for env in envs:
         for k in demos:
             for m in methods:
-                yield f"{m}-{env}-{k}demos", m, env, k, m
+                yield config_name(m, env, k, m), m, env, k, m
             if k in ablation_demos and "onail" in methods:
-                yield f"onail-{env}-{k}demos-few-updates", "onail", env, k, "onail-few-updates"
+                yield config_name("onail", env, k, "onail-few-updates"), "onail", env, k, "onail-few-updates"
 
 
 def pending_runs(args):
@@ -107,21 +114,16 @@ def pending_runs(args):
             yield g
             continue
         module, env, ks, variant = g
-        suffix = "-few-updates" if variant == "onail-few-updates" else ""
-        if len(ks) == 1:
-            name = f"{module}-{env}-{ks[0]}demos{suffix}"
-            yield name, module, env, ks, variant, os.path.join(args.out, name)
-        else:
-            name = f"{module}-{env}-{'-'.join(map(str, ks))}demos{suffix}"
-            yield name, module, env, ks, variant, os.path.join(args.out, "groups", name)
+        name = config_name(module, env, ks if len(ks) > 1 else ks[0], variant)
+        yield name, module, env, ks, variant, os.path.join(args.out, *(["groups"] if len(ks) > 1 else []), name)
 
 
-def collect_members(group_dir: str, root: str, module: str, env: str, ks, suffix: str) -> list[str]:
+def collect_members(group_dir: str, root: str, module: str, env: str, ks, variant: str) -> list[str]:
     """Move a finished several-dataset run's member folders (group_dir/<k>demos) to their configurations'
     folders under `root`; returns their names."""
     names = []
     for k in ks:
-        name = f"{module}-{env}-{k}demos{suffix}"
+        name = config_name(module, env, k, variant)
         src, dst = os.path.join(group_dir, f"{k}demos"), os.path.join(root, name)
         if os.path.isdir(src):
             if os.path.isdir(dst):  # an unfinished earlier start of the same configuration (no summary.json)
@@ -141,10 +143,9 @@ def run_grid(args) -> list[dict]:
     done = []
     t_start = time.perf_counter()
     for name, module, env, ks, variant, out in list(pending_runs(args)):
-        suffix = "-few-updates" if variant == "onail-few-updates" else ""
         several = len(ks) > 1
         if several and os.path.exists(os.path.join(out, "summary.json")):  # finished; its members not moved yet
-            done += collect_members(out, args.out, module, env, ks, suffix)
+            done += collect_members(out, args.out, module, env, ks, variant)
             continue
         if args.time_budget_s is not None and time.perf_counter() - t_start > args.time_budget_s:
             print(f"time budget of {args.time_budget_s:.0f} s spent; stopping before {name} "
@@ -161,7 +162,7 @@ def run_grid(args) -> list[dict]:
         if rc != 0:
             print(f"{name} stopped with exit status {rc}; rerun to resume it", file=sys.stderr)
             return done
-        done += collect_members(out, args.out, module, env, ks, suffix) if several else [name]
+        done += collect_members(out, args.out, module, env, ks, variant) if several else [name]
     return done
 
 
