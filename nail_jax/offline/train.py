@@ -165,19 +165,22 @@ def prepare_data(config: TrainConfig, dataset: data_lib.Dataset) -> tuple[Device
     return dd, norm
 
 
+# Each count field of `DeviceData` and the array whose real rows it counts.
+ROW_COUNTS = {"num_train": "obs", "num_init": "init_obs", "num_val": "val_obs"}
+
+
 def stack_device_data(members: list[DeviceData]) -> DeviceData:
     """Several datasets' `DeviceData` (e.g. 1, 4, 16 and 50 demonstrations of one environment) as one, each
     array padded with zeros to the longest member's rows and stacked along a new leading member axis [G, ...],
     with each member's real row counts set, so that one program can vmap over members as over seeds."""
-    counts = {"num_train": "obs", "num_init": "init_obs", "num_val": "val_obs"}
 
     def pad(x, n):
         return jnp.concatenate([x, jnp.zeros((n - x.shape[0],) + x.shape[1:], x.dtype)]) if x.shape[0] < n else x
 
     fields = {}
     for f in DeviceData._fields:
-        if f in counts:
-            fields[f] = jnp.asarray([getattr(m, counts[f]).shape[0] for m in members], jnp.int32)
+        if f in ROW_COUNTS:
+            fields[f] = jnp.asarray([getattr(m, ROW_COUNTS[f]).shape[0] for m in members], jnp.int32)
         elif f in ("obs_mean", "obs_std"):
             fields[f] = jnp.stack([getattr(m, f) for m in members])
         else:
@@ -188,7 +191,7 @@ def stack_device_data(members: list[DeviceData]) -> DeviceData:
 
 def real_rows(d: DeviceData, field: str) -> Array | int:
     """How many leading rows of `field`'s arrays are real: the count of a stacked member, else all of them."""
-    count = {"obs": d.num_train, "init_obs": d.num_init, "val_obs": d.num_val}[field]
+    count = getattr(d, next(c for c, f in ROW_COUNTS.items() if f == field))
     return getattr(d, field).shape[0] if count is None else count
 
 
@@ -292,7 +295,8 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
     if config.iterations % config.eval_every:
         raise ConfigError(describe("eval_every", f"a divisor of iterations={config.iterations}", config.eval_every,
                                    "choose iterations as a multiple of eval_every"))
-    datasets = list(dataset) if isinstance(dataset, (list, tuple)) else [dataset]
+    several = isinstance(dataset, (list, tuple))
+    datasets = list(dataset) if several else [dataset]
     if not datasets:
         raise ConfigError(describe("dataset", "a dataset or a non-empty list of them", "an empty list",
                                    "pass at least one dataset"))
@@ -307,7 +311,7 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
     if batch_size > smallest:
         raise ConfigError(describe("batch_size", f"at most the {smallest} training transitions", batch_size,
                                    "lower batch_size or use more demonstrations"))
-    if isinstance(dataset, (list, tuple)):
+    if several:
         d, norm = stack_device_data([dd for dd, _ in prepared]), tuple(n for _, n in prepared)
     else:
         (d, norm), = prepared
@@ -400,7 +404,7 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
     chunk = with_matmul_precision(chunk, config.matmul_precision)
     return TrainProgram(init, chunk, config.iterations // config.eval_every, d, norm, alg, config,
                         with_matmul_precision(evaluate, config.matmul_precision), init_eval_key, chunk_eval_key,
-                        len(datasets) if isinstance(dataset, (list, tuple)) else 0)
+                        len(datasets) if several else 0)
 
 
 def make_train(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Callable:
