@@ -53,13 +53,13 @@ def test_ppo_expert_learns_the_point_mass_and_resumes(tmp_path):
     out = tmp_path / "experts"
     common = ["--env=pointmass", "--trainer=ppo", "--num-envs=64", "--unroll-length=16", "--eval-every=10240",
               "--num-trajectories=10", "--episode-length=100", f"--output-dir={out}"]
-    assert main(common + ["--env-steps=40960"]) == 0
-    assert main(common + ["--env-steps=81920", "--resume"]) == 0
+    assert main(common + ["--env-steps=20480"]) == 0
+    assert main(common + ["--env-steps=40960", "--resume"]) == 0
     log = [json.loads(line) for line in (out / "pointmass_ppo_log.jsonl").read_text().splitlines()]
-    assert [r["chunk"] for r in log] == list(range(1, 9)) and log[-1]["env_steps"] == 81920
+    assert [r["chunk"] for r in log] == list(range(1, 5)) and log[-1]["env_steps"] == 40960
     ds = data.load(str(out / "pointmass.npz"))
     m = ds.metadata
-    assert m["expert_training"]["trainer"] == "ppo" and m["expert_training"]["train_env_steps"] == 81920
+    assert m["expert_training"]["trainer"] == "ppo" and m["expert_training"]["train_env_steps"] == 40960
     # random actions score about -115 on this task, the PD expert about -7
     assert m["expert_return_mean"] > -25 and m["random_return"] < -80, (m["expert_return_mean"], m["random_return"])
     assert np.isfinite(jax.tree.leaves(ds.transitions.obs)).all()

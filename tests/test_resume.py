@@ -27,9 +27,9 @@ def _chunks_done(path):
         return 0
 
 
-def _start(out):
+def _start(out, args=ARGS):
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.Popen([sys.executable, "-m", "experiments.onail", f"--output-dir={out}"] + ARGS,
+    return subprocess.Popen([sys.executable, "-m", "experiments.onail", f"--output-dir={out}"] + args,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 
@@ -66,6 +66,26 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, reference):
     assert run("onail", "", ["--resume", str(out)]) == 0
     _same_results(reference, out)
     assert json.loads((out / "summary.json").read_text())["num_seeds"] == 2
+
+
+@pytest.mark.slow
+def test_killed_run_of_several_datasets_resumes_to_the_uninterrupted_result(tmp_path):
+    # One compiled call for 2 and 4 demos: its checkpoint holds both members' seeds on one flat axis, and the
+    # resumed run must write each member's folder as the uninterrupted run does.
+    args = [a for a in ARGS if not a.startswith("--num-demos")] + ["--num-demos", "2", "4"]
+    ref, out = tmp_path / "ref", tmp_path / "run"
+    assert run("onail", "", [f"--output-dir={ref}"] + args) == 0
+    proc = _start(out, args)
+    _wait_for_checkpoint(proc, out / "checkpoint.msgpack", 2)
+    proc.kill()
+    proc.wait()
+    assert not (out / "summary.json").exists() and _chunks_done(out / "checkpoint.msgpack") < 12
+    assert run("onail", "", ["--resume", str(out)]) == 0
+    for member in ("2demos", "4demos"):
+        _same_results(ref / member, out / member)
+    members = json.loads((out / "summary.json").read_text())["members"]
+    assert [members[m]["num_demos"] for m in ("2demos", "4demos")] == [2, 4]
+    assert members == json.loads((ref / "summary.json").read_text())["members"]
 
 
 @pytest.mark.slow
