@@ -230,12 +230,14 @@ class _StopFlag:
         self.signum = signum
 
     def install(self):
+        """Route SIGINT and SIGTERM here, keeping the previous handlers; returns self."""
         import signal
 
         self.previous = {s: signal.signal(s, self) for s in (signal.SIGINT, signal.SIGTERM)}
         return self
 
     def restore(self):
+        """Put the previous SIGINT and SIGTERM handlers back."""
         import signal
 
         for s, h in self.previous.items():

@@ -54,20 +54,24 @@ class Dataset:
 
     @property
     def obs_dim(self) -> int:
+        """S, the observation dimension."""
         return int(self.transitions.obs.shape[1])
 
     @property
     def act_dim(self) -> int:
+        """A, the action dimension."""
         return int(self.transitions.action.shape[1])
 
     @property
     def num_trajectories(self) -> int:
+        """The number of distinct episodes (`episode_id` values) in the dataset."""
         return int(np.unique(self.transitions.episode_id).size)
 
     def __len__(self) -> int:
         return int(self.transitions.obs.shape[0])
 
     def take(self, mask_or_index) -> "Dataset":
+        """The transitions selected by a boolean mask or an index array, with a copy of the metadata."""
         t = self.transitions
         sub = Transitions(*(None if x is None else np.asarray(x)[mask_or_index] for x in t))
         return Dataset(sub, dict(self.metadata))
@@ -367,18 +371,22 @@ class Normalizer(NamedTuple):
 
     @classmethod
     def from_dataset(cls, ds: Dataset, min_std: float = 1e-3) -> "Normalizer":
+        """Per-dimension mean and std [S] of the dataset's observations, the std floored at `min_std`."""
         obs = np.asarray(ds.transitions.obs, np.float64)
         # Constant dimensions (e.g. contact forces that never fire) would divide by zero.
         return cls(obs.mean(0).astype(np.float32), np.maximum(obs.std(0), min_std).astype(np.float32))
 
     @classmethod
     def identity(cls, obs_dim: int) -> "Normalizer":
+        """The normaliser that leaves observations [.., obs_dim] unchanged (mean 0, std 1)."""
         return cls(np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32))
 
     def normalize(self, obs):
+        """(obs - mean) / std, for obs [..., S]."""
         return (obs - self.mean) / self.std
 
     def denormalize(self, obs):
+        """The inverse of `normalize`: obs * std + mean, for obs [..., S]."""
         return obs * self.std + self.mean
 
 

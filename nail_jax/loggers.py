@@ -34,6 +34,8 @@ class Loggers:
             self.wb = wandb_lib.init(project="nail_jax", name=name, config=config or {}, dir=out_dir)
 
     def log(self, metrics: Any, step: int, extra: dict | None = None) -> None:
+        """Log one evaluation's metrics at `step`: each finite field's mean over seeds (returns also min and
+        max), and `extra`."""
         if self.tb is None and self.wb is None:
             return
         scalars = {}
@@ -52,6 +54,7 @@ class Loggers:
             self.wb.log(scalars, step=step)
 
     def close(self) -> None:
+        """Flush and close the TensorBoard writer and the W&B run, where open."""
         if self.tb is not None:
             self.tb.close()
         if self.wb is not None:

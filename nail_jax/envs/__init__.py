@@ -45,11 +45,13 @@ class PointMass:
     dt = 0.1
 
     def reset(self, key: Array) -> PointMassState:
+        """A start at a uniform position in [-1, 1]^2, at rest; obs [4] = (position, velocity)."""
         pos = jax.random.uniform(key, (2,), minval=-1.0, maxval=1.0)
         vel = jnp.zeros(2)
         return PointMassState(jnp.concatenate([pos, vel]), jnp.zeros(()), jnp.zeros(()), pos, vel)
 
     def step(self, state: PointMassState, action: Array) -> PointMassState:
+        """One damped double-integrator step under the clipped action [2]; reward -|pos| - 0.05 |a|^2."""
         a = jnp.clip(action, -1.0, 1.0)
         vel = 0.9 * state.vel + self.dt * 2.0 * a
         pos = state.pos + self.dt * vel
@@ -58,6 +60,7 @@ class PointMass:
 
     @staticmethod
     def expert_action(obs: Array) -> Array:
+        """The analytic PD-controller expert's action [..., 2] for obs [..., 4], clipped to [-1, 1]."""
         pos, vel = obs[..., :2], obs[..., 2:]
         return jnp.clip(-2.0 * pos - 1.2 * vel, -1.0, 1.0)
 
@@ -116,10 +119,12 @@ class WithoutTermination:
         return getattr(self.env, name)
 
     def reset(self, key: Array):
+        """The wrapped env's reset, with `done` cleared."""
         state = self.env.reset(key)
         return state.replace(done=jnp.zeros_like(state.done))
 
     def step(self, state, action: Array):
+        """The wrapped env's step with `done` cleared: its termination is ignored."""
         nxt = self.env.step(state, action)
         return nxt.replace(done=jnp.zeros_like(nxt.done))
 

@@ -146,6 +146,7 @@ class JaxEnv(gym.Env):
         self._state, self._t, self._key = None, 0, jax.random.key(0)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Gymnasium's reset: (obs, info), reseeding the JAX key when `seed` is given."""
         super().reset(seed=seed)
         if seed is not None:
             self._key = jax.random.key(seed)
@@ -154,6 +155,7 @@ class JaxEnv(gym.Env):
         return np.asarray(self._state.obs, np.float32), {}
 
     def step(self, action):
+        """Gymnasium's step: (obs, reward, terminated, truncated, info); the action is clipped to [-1, 1]."""
         if self._state is None:
             raise RuntimeError("call reset() before step()")
         a = jnp.asarray(np.clip(np.asarray(action, np.float32), -1.0, 1.0))

@@ -96,6 +96,7 @@ class Algorithm(NamedTuple):
 
     @property
     def steps_per_iteration(self) -> int:
+        """Gradient steps of one outer iteration: the sum over phases (N_Q + N_pi for O-NAIL)."""
         return sum(p.num_steps for p in self.phases)
 
     def policy_apply(self, params, obs: Array) -> tuple[Array, Array]:

@@ -51,6 +51,7 @@ class TrainConfig:
     deferred_eval: bool = False
 
     def resolved_algo(self):
+        """The algorithm's own config (`algo`, or its defaults when None), checked against `algorithm`."""
         if self.algorithm not in ALGORITHMS:
             raise ConfigError(describe("algorithm", f"one of {sorted(ALGORITHMS)}", repr(self.algorithm),
                                        "check the spelling"))
@@ -142,6 +143,7 @@ class TrainProgram(NamedTuple):
     members: int = 0
 
     def policy_params(self, carry: Carry):
+        """The policy's parameters in a carry: BC's best on the validation NLL, else the current ones."""
         return carry.state.best_params if self.config.algorithm == "bc" else carry.state.policy_params
 
 

@@ -78,6 +78,7 @@ class OnlineConfig:
 
     @property
     def env_steps_per_iteration(self) -> int:
+        """Transitions collected per iteration: rollout_length x num_envs."""
         return self.rollout_length * self.sac.num_envs
 
 
@@ -174,6 +175,7 @@ class OnlineProgram(NamedTuple):
     chunk_eval_key: Callable  # the evaluation key `chunk(carry)` uses
 
     def policy_params(self, carry: OnlineCarry):
+        """The SAC policy's parameters in a carry."""
         return carry.sac.policy_params
 
 
