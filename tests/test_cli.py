@@ -265,11 +265,11 @@ def test_concurrent_compile_gives_the_same_program_and_the_benchmark_times_the_v
 
     out = tmp_path / "compile.json"
     other = " ".join(["--env=pointmass"] + TINY + ALGO_FLAGS["bc"] + ["--num-seeds=1"])  # last one wins
-    assert main(["--algorithm", "bc", "--variants", "sequential", "autotune-cache",
+    # (the sequential compile is the one measured in-process above; each variant costs a fresh process)
+    assert main(["--algorithm", "bc", "--variants", "autotune-cache",
                  "--cache-other-flags", other, "--out", str(out), "--"] + flags) == 0
     rows = json.loads(out.read_text())
-    assert [r["variant"] for r in rows] == ["sequential", "autotune-cache-fill", "autotune-cache-reuse",
-                                            "autotune-cache-other"]
+    assert [r["variant"] for r in rows] == ["autotune-cache-fill", "autotune-cache-reuse", "autotune-cache-other"]
     assert all(r["total_s"] > r["lower_s"] > 0 and r["device"] == "CPU" for r in rows)
     assert rows[-1]["flags"] == other.split() and "autotune_cache_dir=" in rows[-1]["xla_flags"]
     assert "total s" in capsys.readouterr().out
