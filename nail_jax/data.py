@@ -378,7 +378,7 @@ class Normalizer(NamedTuple):
 
     @classmethod
     def identity(cls, obs_dim: int) -> "Normalizer":
-        """The normaliser that leaves observations [.., obs_dim] unchanged (mean 0, std 1)."""
+        """The normaliser that leaves observations [..., obs_dim] unchanged (mean 0, std 1)."""
         return cls(np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32))
 
     def normalize(self, obs):
