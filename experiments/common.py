@@ -359,10 +359,9 @@ def compile_program(program, keys, data, mesh, concurrent: bool = False) -> Comp
 
 
 def drive(algorithm: str, args, argv, setup) -> int:
-    """The shared run loop: compile ahead of time, run chunk by chunk with a progress bar, checkpoint after
-    every evaluation, stop cleanly on SIGINT/SIGTERM, resume, and write the outputs."""
-    from tqdm import tqdm
-
+    """The shared run loop: compile ahead of time, run chunk by chunk with a progress bar (plain lines off a
+    terminal), checkpoint after every evaluation, stop cleanly on SIGINT/SIGTERM, resume, and write the outputs."""
+    from experiments.progress import progress
     from nail_jax import checkpoint
     from nail_jax import sharding as sh
 
@@ -449,7 +448,7 @@ def drive(algorithm: str, args, argv, setup) -> int:
                       f"{algorithm}-{env_name}")
     stop = _StopFlag().install()
     try:
-        with tqdm(total=program.num_chunks, initial=done, desc=algorithm, unit="eval", dynamic_ncols=True) as bar:
+        with progress(program.num_chunks, done, algorithm) as bar:
             for i in range(done, program.num_chunks):
                 k_eval = np.asarray(chunk_key(carry)) if deferred else None
                 carry, m = chunk_c(carry, data)

@@ -39,8 +39,11 @@ def test_cli_tiny_run_writes_all_outputs(tmp_path, algorithm, capsys):
     assert rows[0].startswith("algorithm,env,seed,eval_index,gradient_steps,return_stochastic,return_deterministic")
     assert len(rows) == 1 + 2 * 3  # 2 seeds x (initial + 2 evaluations)
     assert (out / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    printed = capsys.readouterr().out
-    assert "compiled in" in printed and "device CPU" in printed
+    printed = capsys.readouterr()
+    assert "compiled in" in printed.out and "device CPU" in printed.out
+    # off a terminal, progress is one plain line per evaluation, not a bar's carriage returns
+    lines = [ln for ln in printed.err.splitlines() if ln.startswith(f"{algorithm} ")]
+    assert [ln.split()[1] for ln in lines] == ["1/2", "2/2"] and "\r" not in printed.err, printed.err
     # the run refuses to overwrite itself without --overwrite
     assert run(algorithm, "", ["--env=pointmass", f"--output-dir={out}"] + TINY + ALGO_FLAGS[algorithm]) == 2
     assert "--overwrite" in capsys.readouterr().err
