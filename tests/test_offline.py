@@ -374,9 +374,14 @@ def test_pi_tilde_tables_give_the_steps_that_recompute_pi_tilde():
         fresh, m_fresh = phase.step(state, sample_batch(d, key, 8), key)
         cached, m_cached = phase.step(state, sample_batch(d, key, 8, tables), key)
         np.testing.assert_allclose(m_cached["loss"], m_fresh["loss"], rtol=1e-5)
-        for a, b in zip(jax.tree.leaves((fresh.policy_params, fresh.critic_params)),
-                        jax.tree.leaves((cached.policy_params, cached.critic_params))):
-            np.testing.assert_allclose(a, b, atol=1e-6)
+        # The same gradients: Adam's first moments after one step are (1 - beta1) g. (Not the parameters:
+        # Adam's first step is about lr * sign(g), so a gradient at rounding level, such as that of the DV
+        # loss's shift-invariant output bias, flips a parameter by up to 2 lr between two compilations.)
+        opt_states = lambda s: [x for x in jax.tree.leaves((s.policy_opt_state, s.critic_opt_state))
+                                if jnp.issubdtype(x.dtype, jnp.floating)]  # (not Adam's step count)
+        scale = max(float(np.max(np.abs(x))) for x in opt_states(fresh))
+        for a, b in zip(opt_states(fresh), opt_states(cached)):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * scale)
     # a whole iteration, tables forced on against off: the same losses
     run = lambda t: jax.jit(lambda s, k: run_iteration(alg, s, k, d, 8, 1, t))(state, key)[1]
     np.testing.assert_allclose(jnp.stack(run(True)), jnp.stack(run(False)), rtol=1e-4)
