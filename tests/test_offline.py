@@ -375,8 +375,9 @@ def test_pi_tilde_tables_give_the_steps_that_recompute_pi_tilde():
         cached, m_cached = phase.step(state, sample_batch(d, key, 8, tables), key)
         np.testing.assert_allclose(m_cached["loss"], m_fresh["loss"], rtol=1e-5)
         # The same gradients: Adam's first moments after one step are (1 - beta1) g. (Not the parameters:
-        # Adam's first step is about lr * sign(g), so a gradient at rounding level, such as that of the DV
-        # loss's shift-invariant output bias, flips a parameter by up to 2 lr between two compilations.)
+        # Adam's first step is lr * g / (|g| + eps), so a gradient at rounding level, such as that of the critic's
+        # output bias, to which the DV loss is invariant without terminations, moves a parameter by anything up
+        # to lr, differently in two compilations.)
         opt_states = lambda s: [x for x in jax.tree.leaves((s.policy_opt_state, s.critic_opt_state))
                                 if jnp.issubdtype(x.dtype, jnp.floating)]  # (not Adam's step count)
         scale = max(float(np.max(np.abs(x))) for x in opt_states(fresh))
