@@ -370,6 +370,8 @@ def test_pi_tilde_tables_give_the_steps_that_recompute_pi_tilde():
     np.testing.assert_allclose(tables.next_obs[0], mean, atol=1e-6)
     np.testing.assert_allclose(tables.next_obs[1], log_std, atol=1e-6)
     key = jax.random.key(5)
+    opt_states = lambda s: [x for x in jax.tree.leaves((s.policy_opt_state, s.critic_opt_state))
+                            if jnp.issubdtype(x.dtype, jnp.floating)]  # (not Adam's step count)
     for phase in alg.phases:
         fresh, m_fresh = phase.step(state, sample_batch(d, key, 8), key)
         cached, m_cached = phase.step(state, sample_batch(d, key, 8, tables), key)
@@ -378,8 +380,6 @@ def test_pi_tilde_tables_give_the_steps_that_recompute_pi_tilde():
         # Adam's first step is lr * g / (|g| + eps), so a gradient at rounding level, such as that of the critic's
         # output bias, to which the DV loss is invariant without terminations, moves a parameter by anything up
         # to lr, differently in two compilations.)
-        opt_states = lambda s: [x for x in jax.tree.leaves((s.policy_opt_state, s.critic_opt_state))
-                                if jnp.issubdtype(x.dtype, jnp.floating)]  # (not Adam's step count)
         scale = max(float(np.max(np.abs(x))) for x in opt_states(fresh))
         for a, b in zip(opt_states(fresh), opt_states(cached)):
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * scale)
