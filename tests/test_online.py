@@ -17,6 +17,7 @@ from nail_jax import online
 from nail_jax.online.observations import Observation
 from nail_jax.online.reward_models import Samples, make_reward_model
 from nail_jax.rl.sac import SACConfig
+from tests.helpers import jit_long_run
 from tests.test_rl import CounterEnv
 
 TINY_SAC = SACConfig(num_envs=8, batch_size=128, buffer_size=20_000, hidden=(64, 64))
@@ -90,7 +91,7 @@ def test_online_algorithm_improves_discriminator_and_return(algorithm, pointmass
     env, demos = pointmass
     train = online.make_train(tiny_config(algorithm), env, demos)
     keys = jax.random.split(jax.random.key(0), 2)
-    carry, m = jax.jit(jax.vmap(train))(keys)
+    carry, m = jit_long_run(jax.vmap(train))(keys)
     _assert_learns(m, demos)
     assert np.all(np.asarray(m.env_steps)[:, -1] == 25 * 8 * 41)
     if algorithm != "gail":

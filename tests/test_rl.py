@@ -9,6 +9,7 @@ import nail_jax as nj
 from nail_jax.rl import replay
 from nail_jax.rl.sac import SACConfig, make_sac
 from nail_jax.rl.vec_env import Transition, make_vec_env
+from tests.helpers import jit_long_run
 
 
 @struct.dataclass
@@ -95,7 +96,7 @@ def test_sac_learns_pointmass():
                               8, 100)
         return ev.deterministic_return, m
 
-    ret, m = jax.jit(train)(jax.random.key(0))
+    ret, m = jit_long_run(train)(jax.random.key(0))
     random_return = nj.load_demos("pointmass").metadata["random_return"]  # about -117
     assert ret > -25.0 > random_return, ret
     assert m["alpha"][-1] < m["alpha"][0]  # the temperature adapts towards the target entropy
