@@ -9,7 +9,8 @@ import numpy as np
 
 from nail_jax import data
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository, for fresh processes
+# fresh processes run from the repository's root, which `python -m` puts on their path
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def synthetic_dataset(num_traj=6, T=20, obs_dim=4, act_dim=2, seed=0, env="pointmass") -> data.Dataset:
@@ -33,6 +34,5 @@ def run_module_long(module, args, **kwargs) -> subprocess.CompletedProcess:
     train for seconds; see `jit_long_run`), with the rest of conftest's environment. Output is captured."""
     flags = re.sub(r"--xla_backend_optimization_level=\S+", "", os.environ.get("XLA_FLAGS", "")).split()
     env = dict(os.environ, XLA_FLAGS=" ".join(flags + ["--xla_backend_optimization_level=2"]))
-    env["PYTHONPATH"] = _ROOT + os.pathsep + env.get("PYTHONPATH", "")
     return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, env=env, cwd=_ROOT,
                           **kwargs)

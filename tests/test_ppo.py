@@ -54,7 +54,7 @@ def test_ppo_expert_learns_the_point_mass_and_resumes(tmp_path):
     common = ["--env=pointmass", "--trainer=ppo", "--num-envs=64", "--unroll-length=16", "--eval-every=10240",
               "--num-trajectories=10", "--episode-length=100", f"--output-dir={out}"]
     for steps in (["--env-steps=20480"], ["--env-steps=40960", "--resume"]):
-        p = run_module_long("experiments.make_experts", common + steps)  # 56 s in all, against 99 s at level 0
+        p = run_module_long("experiments.make_experts", common + steps)  # 56 s in all; 99 s in-process at level 0
         assert p.returncode == 0, p.stderr[-3000:]
     log = [json.loads(line) for line in (out / "pointmass_ppo_log.jsonl").read_text().splitlines()]
     assert [r["chunk"] for r in log] == list(range(1, 5)) and log[-1]["env_steps"] == 40960
