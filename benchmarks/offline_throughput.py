@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import nail_jax as nj
+from experiments.common import cpu_name
 from nail_jax.io import atomic_write_json
 from nail_jax.offline.train import DeviceData, run_iteration, sample_batch, uses_pi_tilde_tables
 from nail_jax.precision import COMPUTE_DTYPES, MATMUL_PRECISIONS, with_matmul_precision
@@ -176,12 +177,12 @@ def main(argv=None):
     d = synthetic_data(args.dataset_size, args.obs_dim, args.act_dim)
     device = jax.devices()[0]
     results = {"device": "CPU" if device.platform == "cpu" else device.device_kind, "jax": jax.__version__,
-               "host": platform.node(), "args": vars(args), "rows": []}
+               "host": platform.node(), "cpu": cpu_name(), "args": vars(args), "rows": []}
 
     def save():
         atomic_write_json(args.out, results)
 
-    print(f"device: {results['device']}, jax {jax.__version__}")
+    print(f"device: {results['device']}, jax {jax.__version__}, host CPU {results['cpu']}")
     header = (f"{'algorithm':<10} {'seeds':>6} {'mode':<24} {'seed-updates/s':>15} {'compile s':>10} "
               f"{'program MiB':>11} {'process peak MiB':>16}")
     print(header)

@@ -13,6 +13,7 @@ import dataclasses
 import io
 import json
 import os
+import platform
 import shlex
 import sys
 import time
@@ -170,6 +171,20 @@ def device_name() -> str:
     """'CPU', or the platform and kind of the first device, e.g. 'GPU NVIDIA H100 80GB HBM3'."""
     d = jax.devices()[0]
     return "CPU" if d.platform == "cpu" else f"{d.platform.upper()} {getattr(d, 'device_kind', '')}".strip()
+
+
+def cpu_name() -> str:
+    """The host CPU's model and the cores this process may use, e.g. 'AMD EPYC, 2 cores'. CPU timings vary with
+    it, and so may the last digits of XLA's CPU results (its code depends on the host's vector units), so run
+    records keep it beside `device_name()`."""
+    model = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "")
+    except OSError:  # not Linux
+        pass
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return f"{model or platform.processor() or platform.machine()}, {cores} cores"
 
 
 class Experiment(NamedTuple):
@@ -603,7 +618,7 @@ def write_member_outputs(out, algorithm, env_name, members, exp: Experiment, car
                                                 "final_return_mean", "final_return_ci95")}
     nio.atomic_write_json(os.path.join(out, "summary.json"), {
         "algorithm": algorithm, "env": env_name, "members": scores, "num_seeds": S, "wall_time_s": wall_s,
-        "compile_time_s": compile_s, "device": device,
+        "compile_time_s": compile_s, "device": device, "cpu": cpu_name(),
         "seed_updates_per_s": float(np.asarray(metrics.gradient_steps)[:, -1].sum() / wall_s)})
 
 
@@ -640,7 +655,7 @@ def write_outputs(out, algorithm, env_name, ds, exp: Experiment, carry, metrics,
         "final_return_mean": final_mean, "final_return_ci95": final_ci,
         "expert_return": expert, "random_return": random_,
         "normalized_score": mean_ci95(norm)[0], "normalized_score_ci95": mean_ci95(norm)[1],
-        "wall_time_s": wall_s, "compile_time_s": compile_s, "device": device,
+        "wall_time_s": wall_s, "compile_time_s": compile_s, "device": device, "cpu": cpu_name(),
     }
     summary.update(exp.summary(metrics, wall_s, carry))
     if exp.finish is not None:

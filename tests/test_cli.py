@@ -34,7 +34,7 @@ def test_cli_tiny_run_writes_all_outputs(tmp_path, algorithm, capsys):
     assert SUMMARY_FIELDS <= set(summary)
     assert summary["algorithm"] == algorithm and summary["num_seeds"] == 2 and summary["num_demos"] == 4
     assert len(summary["per_seed_final_return"]) == 2 and np.isfinite(summary["final_return_mean"])
-    assert summary["device"] == "CPU" and summary["compile_time_s"] > 0
+    assert summary["device"] == "CPU" and summary["compile_time_s"] > 0 and summary["cpu"].endswith(" cores")
     rows = (out / "metrics.csv").read_text().strip().splitlines()
     assert rows[0].startswith("algorithm,env,seed,eval_index,gradient_steps,return_stochastic,return_deterministic")
     assert len(rows) == 1 + 2 * 3  # 2 seeds x (initial + 2 evaluations)
@@ -116,7 +116,7 @@ def test_offline_benchmark_and_roofline_tiny_modes_write_their_tables(tmp_path, 
     modes = {(r["algorithm"], r["seeds"], r["mode"]) for r in saved["rows"]}
     assert ("onail", 2, "fused") in modes and ("onail", 2, "loop") in modes and ("onail", 2, "sequential") in modes
     assert ("onail", 2, "fused precision=tensorfloat32") in modes and ("onail", 2, "fused unroll=2") in modes
-    assert all(r["rate"] > 0 for r in saved["rows"]) and saved["device"] == "CPU"
+    assert all(r["rate"] > 0 for r in saved["rows"]) and saved["device"] == "CPU" and saved["cpu"].endswith(" cores")
     assert "seed-updates/s" in capsys.readouterr().out
 
     r = roofline(["--tiny", "--throughput", str(out), "--out", str(tmp_path / "roofline.json")])
