@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import io
 import json
 import os
@@ -173,6 +174,7 @@ def device_name() -> str:
     return "CPU" if d.platform == "cpu" else f"{d.platform.upper()} {getattr(d, 'device_kind', '')}".strip()
 
 
+@functools.cache  # the host does not change within a process; a grouped run writes several summaries
 def cpu_name() -> str:
     """The host CPU's model and the cores this process may use, e.g. 'AMD EPYC, 2 cores'. CPU timings vary with
     it, and so may the last digits of XLA's CPU results (its code depends on the host's vector units), so run
