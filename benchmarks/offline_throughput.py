@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import nail_jax as nj
-from experiments.common import cpu_name
+from experiments.common import cpu_name, device_kind
 from nail_jax.io import atomic_write_json
 from nail_jax.offline.train import DeviceData, run_iteration, sample_batch, uses_pi_tilde_tables
 from nail_jax.precision import COMPUTE_DTYPES, MATMUL_PRECISIONS, with_matmul_precision
@@ -175,8 +175,7 @@ def main(argv=None):
         args.variant_dtypes = args.variant_dtypes[:1]
 
     d = synthetic_data(args.dataset_size, args.obs_dim, args.act_dim)
-    device = jax.devices()[0]
-    results = {"device": "CPU" if device.platform == "cpu" else device.device_kind, "jax": jax.__version__,
+    results = {"device": device_kind(), "jax": jax.__version__,
                "host": platform.node(), "cpu": cpu_name(), "args": vars(args), "rows": []}
 
     def save():

@@ -18,6 +18,7 @@ import jax
 import numpy as np
 
 import nail_jax as nj
+from experiments.common import device_kind
 from nail_jax import online
 from nail_jax.io import atomic_write_json
 from nail_jax.rl.sac import SACConfig
@@ -90,8 +91,7 @@ def main(argv=None):
 
     env = nj.envs.make_env(args.env, args.backend)
     demos = nj.load_demos(args.env)
-    device = jax.devices()[0]
-    results = {"device": "CPU" if device.platform == "cpu" else device.device_kind, "jax": jax.__version__,
+    results = {"device": device_kind(), "jax": jax.__version__,
                "env": args.env, "backend": args.backend, "args": vars(args), "rows": []}
     print(f"device: {results['device']}, env {args.env} ({args.backend})")
     print(f"{'algorithm':<6} {'envs':>5} {'seeds':>5} {'mode':<9} {'env steps/s':>12} {'updates/s':>10} "

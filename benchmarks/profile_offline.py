@@ -41,6 +41,7 @@ def trace(args) -> dict:
     import jax
 
     from benchmarks.offline_throughput import algorithm, make_fused, synthetic_data
+    from experiments.common import device_kind
 
     alg = algorithm(args.algorithm, args.obs_dim, args.act_dim, args.hidden, args.batch_size, args.critic_steps,
                     args.actor_steps, args.compute_dtype)
@@ -51,7 +52,7 @@ def trace(args) -> dict:
     with jax.profiler.trace(args.out):
         traced_s = run()
     steps = alg.steps_per_iteration
-    rec = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "algorithm": args.algorithm,
+    rec = {"device": device_kind(), "jax": jax.__version__, "algorithm": args.algorithm,
            "seeds": args.seeds, "compute_dtype": args.compute_dtype, "precision": args.precision,
            "phases": {p.name: p.num_steps for p in alg.phases}, "steps": steps, "compile_s": compile_s,
            "call_s": untraced_s, "traced_call_s": traced_s, "program_bytes": mem,

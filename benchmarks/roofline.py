@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import nail_jax as nj
+from experiments.common import device_kind
 from nail_jax.io import atomic_write_json
 from nail_jax.offline.train import sample_batch
 from nail_jax.precision import with_matmul_precision
@@ -134,8 +135,7 @@ def main(argv=None):
         args.matmul_size, args.seeds, args.hidden, args.batch_size = 256, 2, [16, 16], 16
         args.dataset_size = 500  # offline_throughput.py --tiny's
 
-    device = jax.devices()[0]
-    dev_name = "CPU" if device.platform == "cpu" else device.device_kind
+    dev_name = device_kind()
     fl = analytic_flops(args.obs_dim, args.act_dim, args.hidden, args.batch_size)
     fx = xla_flops(args.obs_dim, args.act_dim, args.hidden, args.batch_size)
     steps = args.critic_steps + args.actor_steps

@@ -168,10 +168,18 @@ def prepare_output_dir(path: str, overwrite: bool) -> None:
     os.makedirs(path, exist_ok=True)
 
 
-def device_name() -> str:
-    """'CPU', or the platform and kind of the first device, e.g. 'GPU NVIDIA H100 80GB HBM3'."""
+def device_kind() -> str:
+    """'CPU', or the kind of the first device, e.g. 'NVIDIA H100 80GB HBM3': the benchmarks' `device` field,
+    by which roofline.py matches a throughput record to its own run."""
     d = jax.devices()[0]
-    return "CPU" if d.platform == "cpu" else f"{d.platform.upper()} {getattr(d, 'device_kind', '')}".strip()
+    return "CPU" if d.platform == "cpu" else getattr(d, "device_kind", "")
+
+
+def device_name() -> str:
+    """'CPU', or the platform and kind of the first device, e.g. 'GPU NVIDIA H100 80GB HBM3': the CLIs'
+    `device` field (summary.json)."""
+    d = jax.devices()[0]
+    return "CPU" if d.platform == "cpu" else f"{d.platform.upper()} {device_kind()}".strip()
 
 
 @functools.cache  # the host does not change within a process; a grouped run writes several summaries

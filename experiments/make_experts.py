@@ -22,6 +22,7 @@ from typing import Callable, NamedTuple
 
 import jax
 
+from experiments.common import device_kind
 from nail_jax import data, envs, experts
 
 
@@ -220,7 +221,7 @@ def train_expert(args, env, episode_length) -> str:
         t0 -= float(extra["wall_s"]) if "wall_s" in extra else _last_logged_wall(log_path)
     else:
         state = tr.init(key)
-    device = "CPU" if jax.devices()[0].platform == "cpu" else jax.devices()[0].device_kind
+    device = device_kind()
     print(f"{tr.name.upper()} expert on {args.env} ({device}): {tr.num_chunks} chunks", flush=True)
     for i in range(done, tr.num_chunks):
         state, m = tr.chunk(state)
