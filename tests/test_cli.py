@@ -276,3 +276,17 @@ def test_concurrent_compile_gives_the_same_program_and_the_benchmark_times_the_v
     assert all(r["total_s"] > r["lower_s"] > 0 and r["device"] == "CPU" for r in rows)
     assert rows[-1]["flags"] == other.split() and "autotune_cache_dir=" in rows[-1]["xla_flags"]
     assert "total s" in capsys.readouterr().out
+
+
+def test_device_strings_of_benchmarks_and_summaries_agree_on_a_gpu(monkeypatch):
+    """roofline.py matches a throughput JSON to its own run by `device_kind()`; summaries carry `device_name()`."""
+    import types
+
+    import jax
+
+    from experiments.common import device_kind, device_name
+
+    assert device_kind() == device_name() == "CPU"
+    gpu = types.SimpleNamespace(platform="gpu", device_kind="NVIDIA H100 80GB HBM3")
+    monkeypatch.setattr(jax, "devices", lambda *a: [gpu])
+    assert device_kind() == "NVIDIA H100 80GB HBM3" and device_name() == "GPU NVIDIA H100 80GB HBM3"
