@@ -7,7 +7,9 @@ over the number of parallel environments and of vmapped seeds, with compile time
 
 Each configuration is also timed as rollout alone (one discriminator and one policy step per iteration),
 which bounds the environment throughput (not in --tiny mode; `--modes full` leaves it out, halving the
-compiles). A measurement, never a test: it asserts nothing about speed.
+compiles). `--eval-episodes N` also times one evaluation point as the CLIs run it (N stochastic and N
+deterministic episodes of `--episode-length` steps per seed, one batched rollout), so that a whole run's time
+splits into iterations and evaluations. A measurement, never a test: it asserts nothing about speed.
 """
 from __future__ import annotations
 
@@ -34,11 +36,37 @@ def make_config(algorithm: str, num_envs: int, args, rollout_only: bool) -> onli
         algorithm=algorithm, rollout_length=args.rollout_length, warmup_steps=1,
         disc_steps=1 if rollout_only else args.disc_steps, policy_steps=1 if rollout_only else args.policy_steps,
         disc_batch_size=args.batch_size, disc_hidden=tuple(args.hidden), sac=sac, episode_length=args.episode_length,
-        iterations=args.iterations, eval_every=args.iterations, eval_episodes=1)
+        iterations=args.iterations, eval_every=args.iterations, eval_episodes=max(1, args.eval_episodes),
+        entropy_floor=args.entropy_floor if algorithm != "gail" else None)
 
 
-def time_iterations(config, env, demos, seeds: int, repeats: int):
-    """(compile_s, seconds per call) of `config.iterations` iterations vmapped over `seeds`, state donated."""
+def _median_seconds(step, state, repeats: int):
+    """(the last state, median seconds) of `repeats` timed calls `state = step(state)`, after one warm-up call;
+    threading the state lets `step` donate it."""
+    state = jax.block_until_ready(step(state))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        state = jax.block_until_ready(step(state))
+        times.append(time.perf_counter() - t)
+    return state, float(np.median(times))
+
+
+def time_evaluation(program, carry, seeds: int, repeats: int):
+    """(compile_s, seconds) of one evaluation point of the vmapped seeds' policies in `carry`: the rollout the
+    CLIs run at every evaluation unless deferred (`program.evaluate`, eval_episodes of each kind per seed)."""
+    fn = jax.jit(jax.vmap(lambda p, k: program.evaluate(p, k)[0]))
+    params, keys = carry.sac.policy_params, jax.random.split(jax.random.key(1), seeds)
+    t0 = time.perf_counter()
+    compiled = fn.lower(params, keys).compile()
+    compile_s = time.perf_counter() - t0
+    step = lambda state: (state[0], compiled(state[0], keys))  # blocking on the state waits for the returns
+    return compile_s, _median_seconds(step, (params, None), repeats)[1]
+
+
+def time_iterations(config, env, demos, seeds: int, repeats: int, evaluation: bool = False):
+    """(compile_s, seconds per call, evaluation) of `config.iterations` iterations vmapped over `seeds`,
+    state donated; evaluation is `time_evaluation`'s (compile_s, seconds) at the end, or None."""
     program = online.make_program(config, env, demos)
     keys = jax.random.split(jax.random.key(0), seeds)
     carry = jax.jit(jax.vmap(lambda k: program.init(k, program.data)[0]))(keys)
@@ -51,13 +79,8 @@ def time_iterations(config, env, demos, seeds: int, repeats: int):
     t0 = time.perf_counter()
     compiled = fn.lower(carry).compile()
     compile_s = time.perf_counter() - t0
-    carry = jax.block_until_ready(compiled(carry))  # warm-up
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        carry = jax.block_until_ready(compiled(carry))
-        times.append(time.perf_counter() - t)
-    return compile_s, float(np.median(times))
+    carry, sec = _median_seconds(compiled, carry, repeats)
+    return compile_s, sec, time_evaluation(program, carry, seeds, repeats) if evaluation else None
 
 
 def main(argv=None):
@@ -75,6 +98,10 @@ def main(argv=None):
     p.add_argument("--buffer-size", type=int, default=200_000)
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     p.add_argument("--episode-length", type=int, default=1000)
+    p.add_argument("--entropy-floor", type=float, default=None,
+                   help="NAIL / AIRL: the entropy floor (the nail CLI's default is minus the action dimension)")
+    p.add_argument("--eval-episodes", type=int, default=0,
+                   help="also time one evaluation point of this many episodes of each kind per seed (0: off)")
     p.add_argument("--iterations", type=int, default=10, help="iterations per timed call")
     p.add_argument("--modes", nargs="+", choices=["full", "rollout"], default=["full", "rollout"],
                    help="full iterations, and/or rollout alone (one discriminator and one policy step); each "
@@ -87,31 +114,37 @@ def main(argv=None):
     if args.tiny:
         args.env, args.num_envs, args.seeds, args.hidden, args.batch_size = "pointmass", [4], [2], [16], 32
         args.buffer_size, args.policy_steps, args.disc_steps, args.iterations, args.repeats = 1000, 4, 2, 2, 1
-        args.episode_length, args.rollout_length, args.modes = 20, 4, ["full"]
+        args.episode_length, args.rollout_length, args.modes, args.eval_episodes = 20, 4, ["full"], 2
 
     env = nj.envs.make_env(args.env, args.backend)
     demos = nj.load_demos(args.env)
     results = {"device": device_kind(), "jax": jax.__version__,
                "env": args.env, "backend": args.backend, "args": vars(args), "rows": []}
     print(f"device: {results['device']}, env {args.env} ({args.backend})")
+    eval_head = f" {'eval s':>7} {'eval compile s':>14}" if args.eval_episodes else ""
     print(f"{'algorithm':<6} {'envs':>5} {'seeds':>5} {'mode':<9} {'env steps/s':>12} {'updates/s':>10} "
-          f"{'compile s':>9}")
+          f"{'s/iteration':>11} {'compile s':>9}{eval_head}")
     for name in args.algorithms:
         for num_envs in args.num_envs:
             for seeds in args.seeds:
                 for rollout_only in [m == "rollout" for m in args.modes]:
                     cfg = make_config(name, num_envs, args, rollout_only)
-                    compile_s, sec = time_iterations(cfg, env, demos, seeds, args.repeats)
+                    evaluation = bool(args.eval_episodes) and not rollout_only
+                    compile_s, sec, ev = time_iterations(cfg, env, demos, seeds, args.repeats, evaluation)
                     env_steps = seeds * cfg.iterations * cfg.env_steps_per_iteration
                     updates = seeds * cfg.iterations * (cfg.policy_steps + cfg.disc_steps)
                     row = dict(algorithm=name, num_envs=num_envs, seeds=seeds,
                                mode="rollout" if rollout_only else "full", env_steps_per_s=env_steps / sec,
                                updates_per_s=updates / sec, compile_s=compile_s, seconds_per_call=sec,
                                config=dict(policy_steps=cfg.policy_steps, disc_steps=cfg.disc_steps,
-                                           rollout_length=cfg.rollout_length))
+                                           rollout_length=cfg.rollout_length, entropy_floor=cfg.entropy_floor))
+                    line = (f"{name:<6} {num_envs:>5} {seeds:>5} {row['mode']:<9} {row['env_steps_per_s']:>12,.0f} "
+                            f"{row['updates_per_s']:>10,.0f} {sec / cfg.iterations:>11.4f} {compile_s:>9.1f}")
+                    if ev is not None:
+                        row.update(eval_compile_s=ev[0], eval_s=ev[1], eval_episodes=args.eval_episodes)
+                        line += f" {ev[1]:>7.3f} {ev[0]:>14.1f}"
                     results["rows"].append(row)
-                    print(f"{name:<6} {num_envs:>5} {seeds:>5} {row['mode']:<9} {row['env_steps_per_s']:>12,.0f} "
-                          f"{row['updates_per_s']:>10,.0f} {compile_s:>9.1f}", flush=True)
+                    print(line, flush=True)
                     atomic_write_json(args.out, results)
     print(f"wrote {args.out}")
     return results

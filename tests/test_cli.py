@@ -154,6 +154,7 @@ def test_online_benchmark_tiny_mode_writes_its_table(tmp_path, capsys):
     rows = result["rows"]
     assert {r["mode"] for r in rows} == {"full"} and result["args"]["modes"] == ["full"]  # the record says what ran
     assert all(r["env_steps_per_s"] > 0 and r["updates_per_s"] > 0 and r["compile_s"] > 0 for r in rows)
+    assert all(r["eval_s"] > 0 and r["eval_episodes"] == 2 for r in rows)  # tiny mode times an evaluation too
     assert "env steps/s" in capsys.readouterr().out
 
 
