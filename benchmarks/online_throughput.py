@@ -110,6 +110,8 @@ def main(argv=None):
     p.add_argument("--out", default="benchmarks/results/online_throughput.json")
     p.add_argument("--tiny", action="store_true", help="a seconds-long smoke run on the point mass")
     args = p.parse_args(argv)
+    if args.eval_episodes < 0:
+        p.error(f"--eval-episodes must be 0 (off) or a positive number of episodes, got {args.eval_episodes}")
     args.modes = list(dict.fromkeys(args.modes))  # `--modes full full` would compile and time one mode twice
     if args.tiny:
         args.env, args.num_envs, args.seeds, args.hidden, args.batch_size = "pointmass", [4], [2], [16], 32
