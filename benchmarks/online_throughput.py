@@ -60,8 +60,7 @@ def time_evaluation(program, carry, seeds: int, repeats: int):
     t0 = time.perf_counter()
     compiled = fn.lower(params, keys).compile()
     compile_s = time.perf_counter() - t0
-    step = lambda state: (state[0], compiled(state[0], keys))  # blocking on the state waits for the returns
-    return compile_s, _median_seconds(step, (params, None), repeats)[1]
+    return compile_s, _median_seconds(lambda _: compiled(params, keys), None, repeats)[1]
 
 
 def time_iterations(config, env, demos, seeds: int, repeats: int, evaluation: bool = False):
