@@ -14,12 +14,15 @@ splits into iterations and evaluations. A measurement, never a test: it asserts 
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import time
 
 import jax
-import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run as a script too
 import nail_jax as nj
+from benchmarks.timing import median_seconds
 from experiments.common import device_kind
 from nail_jax import online
 from nail_jax.io import atomic_write_json
@@ -40,18 +43,6 @@ def make_config(algorithm: str, num_envs: int, args, rollout_only: bool) -> onli
         entropy_floor=args.entropy_floor if algorithm != "gail" else None)
 
 
-def _median_seconds(step, state, repeats: int):
-    """(the last state, median seconds) of `repeats` timed calls `state = step(state)`, after one warm-up call;
-    threading the state lets `step` donate it."""
-    state = jax.block_until_ready(step(state))
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        state = jax.block_until_ready(step(state))
-        times.append(time.perf_counter() - t)
-    return state, float(np.median(times))
-
-
 def time_evaluation(program, carry, seeds: int, repeats: int):
     """(compile_s, seconds) of one evaluation point of the vmapped seeds' policies in `carry`: the rollout the
     CLIs run at every evaluation unless deferred (`program.evaluate`, eval_episodes of each kind per seed)."""
@@ -60,7 +51,7 @@ def time_evaluation(program, carry, seeds: int, repeats: int):
     t0 = time.perf_counter()
     compiled = fn.lower(params, keys).compile()
     compile_s = time.perf_counter() - t0
-    return compile_s, _median_seconds(lambda _: compiled(params, keys), None, repeats)[1]
+    return compile_s, median_seconds(lambda _: compiled(params, keys), None, repeats)[1]
 
 
 def time_iterations(config, env, demos, seeds: int, repeats: int, evaluation: bool = False):
@@ -78,7 +69,7 @@ def time_iterations(config, env, demos, seeds: int, repeats: int, evaluation: bo
     t0 = time.perf_counter()
     compiled = fn.lower(carry).compile()
     compile_s = time.perf_counter() - t0
-    carry, sec = _median_seconds(compiled, carry, repeats)
+    carry, sec = median_seconds(compiled, carry, repeats)
     return compile_s, sec, time_evaluation(program, carry, seeds, repeats) if evaluation else None
 
 

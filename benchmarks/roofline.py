@@ -15,13 +15,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import time
+import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run as a script too
 import nail_jax as nj
+from benchmarks.timing import median_seconds
 from experiments.common import device_kind
 from nail_jax.io import atomic_write_json
 from nail_jax.offline.train import sample_batch
@@ -74,17 +76,6 @@ def xla_flops(obs_dim: int, act_dim: int, hidden, batch: int) -> dict:
     return out
 
 
-def time_fn(fn, *args, repeats: int = 5) -> float:
-    """Median wall time of `fn(*args)` over `repeats` calls, after one untimed call (compile, warm-up)."""
-    jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
-
-
 BF16_INPUTS = "bf16 inputs"  # not a matmul precision: bfloat16 operands (the rate compute_dtype=bfloat16 can reach)
 
 
@@ -107,7 +98,7 @@ def matmul_rates(n: int, seeds: int, batch: int, hidden: int, precisions) -> lis
                 fn, args_ = jax.jit(chain), (a.astype(jnp.bfloat16), b.astype(jnp.bfloat16))
             else:
                 fn, args_ = jax.jit(with_matmul_precision(chain, p)), (a, b)
-            s = time_fn(fn, *args_)
+            s = median_seconds(lambda _: fn(*args_), None, 5)[1]
             rows.append({"shape": shape_name, "dims": [list(sa), list(sb)], "precision": p,
                          "tflops": flops / s / 1e12})
     return rows

@@ -158,6 +158,16 @@ def test_online_benchmark_tiny_mode_writes_its_table(tmp_path, capsys):
     assert "env steps/s" in capsys.readouterr().out
 
 
+def test_benchmark_timer_threads_the_state_and_refuses_no_repeats():
+    from benchmarks.timing import median_seconds
+
+    calls = []
+    state, sec = median_seconds(lambda s: calls.append(s) or s + 1, 0, repeats=3)
+    assert calls == [0, 1, 2, 3] and state == 4 and sec >= 0  # one warm-up, then each call gets the last state
+    with pytest.raises(ValueError, match="at least one"):
+        median_seconds(lambda s: s, 0, repeats=0)
+
+
 def test_paper_grid_runs_resumes_per_configuration_and_reports(tmp_path, capsys):
     from experiments.paper_offline import main
 
