@@ -1,6 +1,7 @@
-"""The one wall-clock timer of the benchmark scripts: the median of timed calls after one untimed warm-up
-(which absorbs compilation and first-call allocation), blocking on each call's outputs so that JAX's
-asynchronous dispatch does not hide device time."""
+"""The wall-clock timer of the online benchmark and the roofline: the median of timed calls after one untimed
+warm-up (which absorbs compilation and first-call allocation), blocking on each call's outputs so that JAX's
+asynchronous dispatch does not hide device time. (`offline_throughput.py` times its own calls: each draws
+fresh keys outside the timed span.)"""
 from __future__ import annotations
 
 import time
