@@ -15,7 +15,9 @@ This is a measurement, never a test: it asserts nothing about speed.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
+import sys
 import time
 from typing import NamedTuple
 
@@ -23,7 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run as a script too
 import nail_jax as nj
+from benchmarks.timing import compile_seconds
 from experiments.common import cpu_name, device_kind
 from nail_jax.io import atomic_write_json
 from nail_jax.offline.train import DeviceData, run_iteration, sample_batch, uses_pi_tilde_tables
@@ -96,9 +100,7 @@ def make_fused(alg, d: DeviceData, seeds: int, iterations: int, precision: str =
 
     fn = jax.jit(with_matmul_precision(jax.vmap(run_iterations), precision), donate_argnums=0)
     holder = {"states": jax.jit(jax.vmap(alg.init))(jax.random.split(jax.random.key(0), seeds)), "i": 0}
-    t0 = time.perf_counter()
-    compiled = fn.lower(holder["states"], jax.random.split(jax.random.key(0), seeds)).compile()
-    compile_s = time.perf_counter() - t0
+    compiled, compile_s = compile_seconds(fn, holder["states"], jax.random.split(jax.random.key(0), seeds))
 
     def run():
         holder["i"] += 1

@@ -16,13 +16,12 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 import jax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run as a script too
 import nail_jax as nj
-from benchmarks.timing import median_seconds
+from benchmarks.timing import compile_seconds, median_seconds
 from experiments.common import device_kind
 from nail_jax import online
 from nail_jax.io import atomic_write_json
@@ -48,9 +47,7 @@ def time_evaluation(program, carry, seeds: int, repeats: int):
     CLIs run at every evaluation unless deferred (`program.evaluate`, eval_episodes of each kind per seed)."""
     fn = jax.jit(jax.vmap(lambda p, k: program.evaluate(p, k)[0]))
     params, keys = carry.sac.policy_params, jax.random.split(jax.random.key(1), seeds)
-    t0 = time.perf_counter()
-    compiled = fn.lower(params, keys).compile()
-    compile_s = time.perf_counter() - t0
+    compiled, compile_s = compile_seconds(fn, params, keys)
     return compile_s, median_seconds(lambda _: compiled(params, keys), None, repeats)[1]
 
 
@@ -66,9 +63,7 @@ def time_iterations(config, env, demos, seeds: int, repeats: int, evaluation: bo
                             length=config.iterations)[0]
 
     fn = jax.jit(jax.vmap(run), donate_argnums=0)
-    t0 = time.perf_counter()
-    compiled = fn.lower(carry).compile()
-    compile_s = time.perf_counter() - t0
+    compiled, compile_s = compile_seconds(fn, carry)
     carry, sec = median_seconds(compiled, carry, repeats)
     return compile_s, sec, time_evaluation(program, carry, seeds, repeats) if evaluation else None
 
@@ -100,6 +95,8 @@ def main(argv=None):
     p.add_argument("--out", default="benchmarks/results/online_throughput.json")
     p.add_argument("--tiny", action="store_true", help="a seconds-long smoke run on the point mass")
     args = p.parse_args(argv)
+    if args.repeats < 1:
+        p.error(f"--repeats must be 1 or more timed calls, got {args.repeats}")
     if args.eval_episodes < 0:
         p.error(f"--eval-episodes must be 0 (off) or a positive number of episodes, got {args.eval_episodes}")
     args.modes = list(dict.fromkeys(args.modes))  # `--modes full full` would compile and time one mode twice

@@ -1,13 +1,20 @@
-"""The wall-clock timer of the online benchmark and the roofline: the median of timed calls after one untimed
-warm-up (which absorbs compilation and first-call allocation), blocking on each call's outputs so that JAX's
-asynchronous dispatch does not hide device time. (`offline_throughput.py` times its own calls: each draws
-fresh keys outside the timed span.)"""
+"""The wall-clock timers of the benchmark scripts: the compile time of a jitted function, kept apart from its
+run time, and the median of timed calls after one untimed warm-up (which absorbs first-call allocation),
+blocking on each call's outputs so that JAX's asynchronous dispatch does not hide device time.
+(`offline_throughput.py` times its own calls: each draws fresh keys outside the timed span.)"""
 from __future__ import annotations
 
 import time
 
 import jax
 import numpy as np
+
+
+def compile_seconds(fn, *args):
+    """(the ahead-of-time compiled `fn` for `args`, seconds spent tracing, lowering and compiling it)."""
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    return compiled, time.perf_counter() - t0
 
 
 def median_seconds(step, state, repeats: int):
@@ -17,7 +24,7 @@ def median_seconds(step, state, repeats: int):
     ignores its argument times a fixed call, as `lambda _: fn(*args)`.
     """
     if repeats < 1:
-        raise ValueError(f"repeats={repeats}: time at least one call (pass --repeats 1 or more)")
+        raise ValueError(f"repeats={repeats}: time at least one call")
     state = jax.block_until_ready(step(state))
     times = []
     for _ in range(repeats):

@@ -168,6 +168,14 @@ def test_benchmark_timer_threads_the_state_and_refuses_no_repeats():
         median_seconds(lambda s: s, 0, repeats=0)
 
 
+def test_online_benchmark_refuses_no_repeats_before_compiling(capsys):
+    from benchmarks.online_throughput import main
+
+    with pytest.raises(SystemExit):
+        main(["--tiny", "--repeats", "0"])
+    assert "--repeats must be 1 or more" in capsys.readouterr().err
+
+
 def test_paper_grid_runs_resumes_per_configuration_and_reports(tmp_path, capsys):
     from experiments.paper_offline import main
 
