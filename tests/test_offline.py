@@ -290,6 +290,28 @@ def test_bc_early_stopping_restores_best_parameters(pointmass):
     assert best_nll <= final_nll
 
 
+def test_bc_scan_while_equals_scan_and_stops_with_the_last_seed(pointmass):
+    """The early-exit loop of BC's warm start gives the full scan's result, per seed under vmap, but runs
+    only the blocks of its slowest seed."""
+    ds, _ = pointmass
+    bc_cfg = nj.BCConfig(hidden=(16, 16), batch_size=8, eval_interval_steps=50, patience=1, lr=5e-2)
+    program = nj.make_program(_tiny_config("bc", bc=bc_cfg), ds, None)
+    alg, d = program.algorithm, program.data
+    block = bc.make_block(alg, lambda k: sample_batch(d, k, alg.config.batch_size), d.val_obs, d.val_action)
+    es0 = jax.vmap(lambda k: bc.init_early_stopping(alg.init(k)))(jax.random.split(jax.random.key(0), 3))
+    ks = jax.vmap(lambda k: jax.random.split(k, 30))(jax.random.split(jax.random.key(1), 3))
+    full = jax.jit(jax.vmap(lambda e, k: jax.lax.scan(block, e, k)[0]))(es0, ks)
+    early, runs = jax.jit(jax.vmap(lambda e, k: bc.scan_while(lambda x, kk: block(x, kk)[0], e, k,
+                                                               lambda x: ~x.stopped)))(es0, ks)
+    assert bool(np.all(np.asarray(full.stopped)))
+    np.testing.assert_array_equal(early.steps_taken, full.steps_taken)
+    np.testing.assert_array_equal(runs, np.asarray(full.steps_taken) // 50)  # each seed ran until it stopped
+    assert int(np.max(runs)) < 30
+    for a, b in zip(jax.tree.leaves((early.best_params, early.train.policy_params, early.best_val_nll)),
+                    jax.tree.leaves((full.best_params, full.train.policy_params, full.best_val_nll))):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+
+
 def test_make_train_rejects_bad_inputs(pointmass):
     ds, env = pointmass
     with pytest.raises(ConfigError, match="eval_every"):

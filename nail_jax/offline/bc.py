@@ -110,6 +110,29 @@ def make_block(alg: Algorithm, sample_batch, val_obs, val_action, num_val=None):
     return block
 
 
+def scan_while(body, carry, keys: jax.Array, running) -> tuple[Any, jax.Array]:
+    """`carry = body(carry, keys[i])` for i = 0, 1, ... while `running(carry)`, at most len(keys) times;
+    returns (carry, blocks run).
+
+    Equals `lax.scan` over all the keys whenever a carry that is no longer running is a fixed point of `body`
+    (an early-stopped BC state, a diverged seed: `make_block` and the divergence guard leave both as they
+    are), but ends early: under `vmap` over seeds the loop runs until no seed is running, so BC costs the
+    steps of its slowest seed instead of always `max_steps` (with the paper's patience, seeds on hopper
+    stopped after 52k-83k of the 100k steps)."""
+    n = keys.shape[0]
+
+    def cond(c):
+        i, x = c
+        return (i < n) & running(x)
+
+    def step(c):
+        i, x = c
+        return i + 1, body(x, keys[i])
+
+    i, carry = jax.lax.while_loop(cond, step, (jnp.zeros((), jnp.int32), carry))
+    return carry, i
+
+
 def num_blocks(config: BCConfig) -> int:
     """How many validation blocks of `eval_interval_steps` BC runs at most (`max_steps` in all, at least 1)."""
     return max(1, config.max_steps // config.eval_interval_steps)

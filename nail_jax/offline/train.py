@@ -338,7 +338,9 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
     def bc_fit(key, dd: DeviceData):
         k_init, k_run = jax.random.split(key)
         es = bc.init_early_stopping(bc_alg.init(k_init))
-        es, _ = jax.lax.scan(bc_block_fn(dd), es, jax.random.split(k_run, bc.num_blocks(config.bc)))
+        block = bc_block_fn(dd)
+        es, _ = bc.scan_while(lambda e, k: block(e, k)[0], es, jax.random.split(k_run, bc.num_blocks(config.bc)),
+                              lambda e: ~e.stopped)
         return es
 
     def metrics(dd, steps, params, key, critic_loss=nan, actor_loss=nan, val=nan, diverged=None):
@@ -361,9 +363,11 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
                 es, div = c
                 new, val = block(es, k)
                 ok = all_finite(new.train.policy_params) & jnp.isfinite(val)
-                return guard(es, new, div, es.steps_taken, ok), val
+                return guard(es, new, div, es.steps_taken, ok)
 
-            (es, div), _ = jax.lax.scan(body, (carry.state, carry.diverged_at), jax.random.split(k_run, config.eval_every))
+            # A stopped or diverged seed is a fixed point of `body`, so the chunk ends once every seed is one.
+            (es, div), _ = bc.scan_while(body, (carry.state, carry.diverged_at),
+                                         jax.random.split(k_run, config.eval_every), lambda c: ~c[0].stopped & (c[1] < 0))
             m = metrics(dd, es.steps_taken, es.best_params, k_eval, val=es.best_val_nll, diverged=div)
             return Carry(es, k_next, carry.bc_steps, div), m
 
