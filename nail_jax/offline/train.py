@@ -366,8 +366,9 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
                 return guard(es, new, div, es.steps_taken, ok)
 
             # A stopped or diverged seed is a fixed point of `body`, so the chunk ends once every seed is one.
+            running = lambda c: ~c[0].stopped & (c[1] < 0)
             (es, div), _ = bc.scan_while(body, (carry.state, carry.diverged_at),
-                                         jax.random.split(k_run, config.eval_every), lambda c: ~c[0].stopped & (c[1] < 0))
+                                         jax.random.split(k_run, config.eval_every), running)
             m = metrics(dd, es.steps_taken, es.best_params, k_eval, val=es.best_val_nll, diverged=div)
             return Carry(es, k_next, carry.bc_steps, div), m
 
