@@ -23,14 +23,16 @@ def message(fn):
     return out if isinstance(out, str) else "(no error)"
 
 
-def cli(argv):
+def cli(argv, algorithm="onail"):
     import contextlib
     import io
+
+    from experiments.online_common import build_parser
 
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
         try:
-            run("onail", "", argv)
+            run(algorithm, "", argv, parser=build_parser(algorithm, "") if algorithm != "onail" else None)
         except SystemExit:
             pass
     return err.getvalue().strip().splitlines()[-1]
@@ -53,7 +55,7 @@ open(os.path.join(d, "bad.hdf5"), "wb").write(b"not hdf5")
 os.environ["MINARI_DATASETS_PATH"] = d
 import nail_jax.data_formats  # noqa: E402,F401
 import nail_jax.online  # noqa: E402,F401
-TESTS = {'obs dim differs from the environment': 'test_data::test_validation_errors_name_the_problem', 'obs dim differs (CLI)': 'test_cli::test_cli_errors_name_the_problem[obs_dim]', 'NaN in a dataset': 'test_data::test_validation_errors_name_the_problem, test_cli::…[nan]', 'actions outside [-1, 1]': 'test_data::test_validation_errors_name_the_problem, test_cli::…[action_bounds]', 'empty dataset': 'test_data::test_validation_errors_name_the_problem', 'truncated file': 'test_data::test_file_errors', 'empty file': 'test_data::test_file_errors', 'wrong array rank': 'test_data::test_validation_errors_name_the_problem', 'unknown environment': 'test_cli::…[unknown_env]', 'unknown algorithm': 'test_offline::test_config_errors', 'unknown hyperparameter': 'test_offline::test_config_errors', 'negative learning rate': 'test_offline::test_config_errors', 'gamma outside [0, 1)': 'test_offline::test_config_errors', 'batch larger than the dataset': 'test_offline::test_make_train_rejects_bad_inputs', '--num-demos larger than the dataset': 'test_data::test_select_trajectories_by_seed, test_cli::…[too_many_demos]', 'no bundled demos for an env': 'test_data::test_file_errors', 'output dir holds another run': 'test_cli::test_cli_tiny_run_writes_all_outputs', '--resume of a folder with no run': 'test_resume::test_checkpoint_errors', 'D4RL file that is not hdf5': 'test_ecosystem::test_d4rl_hdf5_mapping', 'Minari dataset that is not there': 'test_ecosystem::test_minari_export_and_load_round_trip', 'AIRL from demonstrations without actions': 'test_online::test_airl_needs_expert_actions', 'estimator the algorithm lacks': 'test_online::test_airl_needs_expert_actions'}
+TESTS = {'obs dim differs from the environment': 'test_data::test_validation_errors_name_the_problem', 'obs dim differs (CLI)': 'test_cli::test_cli_errors_name_the_problem[obs_dim]', 'NaN in a dataset': 'test_data::test_validation_errors_name_the_problem, test_cli::…[nan]', 'actions outside [-1, 1]': 'test_data::test_validation_errors_name_the_problem, test_cli::…[action_bounds]', 'empty dataset': 'test_data::test_validation_errors_name_the_problem', 'truncated file': 'test_data::test_file_errors', 'empty file': 'test_data::test_file_errors', 'wrong array rank': 'test_data::test_validation_errors_name_the_problem', 'unknown environment': 'test_cli::…[unknown_env]', 'unknown algorithm': 'test_offline::test_config_errors', 'unknown hyperparameter': 'test_offline::test_config_errors', 'negative learning rate': 'test_offline::test_config_errors', 'gamma outside [0, 1)': 'test_offline::test_config_errors', 'batch larger than the dataset': 'test_offline::test_make_train_rejects_bad_inputs', '--num-demos larger than the dataset': 'test_data::test_select_trajectories_by_seed, test_cli::…[too_many_demos]', 'no bundled demos for an env': 'test_data::test_file_errors', 'output dir holds another run': 'test_cli::test_cli_tiny_run_writes_all_outputs', '--resume of a folder with no run': 'test_resume::test_checkpoint_errors', 'D4RL file that is not hdf5': 'test_ecosystem::test_d4rl_hdf5_mapping', 'Minari dataset that is not there': 'test_ecosystem::test_minari_export_and_load_round_trip', 'AIRL from demonstrations without actions': 'test_online::test_airl_needs_expert_actions', 'estimator the algorithm lacks': 'test_online::test_airl_needs_expert_actions', 'SAC hyperparameter out of range (online)': 'test_online::test_online_config_errors_name_the_field_before_tracing', 'count flag below 1 (CLI)': 'test_cli::test_online_cli_refuses_counts_below_one_when_parsing'}
 cases = [
     ("obs dim differs from the environment", lambda: nj.data.validate(ds, obs_dim=27)),
     ("obs dim differs (CLI)", lambda: cli([f"--env={d}/dim5.npz", f"--output-dir={d}/o1"])),
@@ -81,6 +83,10 @@ cases = [
     ("estimator the algorithm lacks", lambda: nj.online.make_train(
         nj.online.OnlineConfig(algorithm="airl", estimator="kliep"), nj.envs.make_env("pointmass"),
         nj.load_demos("pointmass"))),
+    ("SAC hyperparameter out of range (online)", lambda: nj.online.make_train(
+        nj.online.OnlineConfig(sac=nj.rl.sac.SACConfig(buffer_size=0)), nj.envs.make_env("pointmass"),
+        nj.load_demos("pointmass"))),
+    ("count flag below 1 (CLI)", lambda: cli(["--env=pointmass", "--num-envs=0"], algorithm="nail")),
 ]
 print("| bad input | message | test |")
 print("|---|---|---|")

@@ -35,6 +35,18 @@ PAPER = {
 }
 
 
+def positive_int(text: str) -> int:
+    """argparse type of a count flag: refuses 0, negatives and non-integers when the flags are parsed, before
+    anything is loaded or traced (a count that defaults to None stays None: the default is not parsed)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = None
+    if value is None or value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, found {text!r}. Fix: pass 1 or more")
+    return value
+
+
 def add_shared_arguments(p: argparse.ArgumentParser) -> None:
     """The flags every CLI (offline and online) takes: data, evaluation, seeds, outputs, devices."""
     p.add_argument("--env", default=None,
@@ -45,7 +57,8 @@ def add_shared_arguments(p: argparse.ArgumentParser) -> None:
                    help="expert trajectories to use (default: all). Offline, several numbers (e.g. 1 4 16 50) train "
                         "one run per number in one compiled call, written to OUTPUT_DIR/<k>demos/")
     p.add_argument("--eval-episodes", type=int, default=10, help="rollouts per evaluation (stochastic and deterministic)")
-    p.add_argument("--episode-length", type=int, default=None, help="steps per evaluation rollout (default: the env's, 1000 for Brax)")
+    p.add_argument("--episode-length", type=positive_int, default=None,
+                   help="steps per evaluation rollout (default: the env's, 1000 for Brax)")
     p.add_argument("--backend", default="mjx", help="Brax physics backend")
     p.add_argument("--eval-env", default=None, help="environment to evaluate in, when a dataset file records none")
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256], help="hidden layer widths of all networks")
@@ -135,7 +148,7 @@ def make_config(algorithm: str, args, ds: nj.Dataset) -> nj.TrainConfig:
     bc_kwargs = dict(hidden=hidden, batch_size=args.batch_size, patience=args.bc_patience)
     if algorithm == "bc":
         bc_kwargs.update(lr=args.lr, weight_decay=args.weight_decay,
-                         eval_interval_steps=args.actor_steps or 500)
+                         eval_interval_steps=500 if args.actor_steps is None else args.actor_steps)
         bc_kwargs["max_steps"] = args.iterations * bc_kwargs["eval_interval_steps"]
         algo = None
     else:
@@ -149,7 +162,7 @@ def make_config(algorithm: str, args, ds: nj.Dataset) -> nj.TrainConfig:
         algo = nj.offline.common.make_config(nj.offline.ALGORITHMS[algorithm][0], overrides)
     bc_cfg = nj.offline.common.make_config(nj.BCConfig, bc_kwargs)
     episode_length = args.episode_length or ds.metadata.get("episode_length") or nj.envs.default_episode_length(
-        ds.metadata.get("env", ""))
+        ds.metadata.get("env", ""))  # --episode-length is positive_int, so `or` only skips None
     return nj.TrainConfig(algorithm=algorithm, algo=algo, bc=bc_cfg, iterations=args.iterations,
                           eval_every=args.eval_every, eval_episodes=args.eval_episodes,
                           episode_length=int(episode_length), init_states=args.init_states, split_seed=args.seed,

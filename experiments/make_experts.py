@@ -22,7 +22,7 @@ from typing import Callable, NamedTuple
 
 import jax
 
-from experiments.common import device_kind
+from experiments.common import device_kind, positive_int
 from nail_jax import data, envs, experts
 
 
@@ -30,8 +30,9 @@ def main(argv=None) -> int:
     """Train an expert (--trainer), or load one (--from-params), and roll out its demonstrations to .npz."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="pointmass", help="environment name (only 'pointmass' has a built-in expert)")
-    p.add_argument("--num-trajectories", type=int, default=50, help="number of demonstrations (default 50)")
-    p.add_argument("--episode-length", type=int, default=None, help="steps per trajectory (default: the env's)")
+    p.add_argument("--num-trajectories", type=positive_int, default=50, help="number of demonstrations (default 50)")
+    p.add_argument("--episode-length", type=positive_int, default=None,
+                   help="steps per trajectory (default: the env's)")
     p.add_argument("--noise-std", type=float, default=0.1, help="std of the expert's Gaussian action noise")
     p.add_argument("--deterministic", action="store_true", help="record the noiseless expert")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed")
@@ -39,11 +40,12 @@ def main(argv=None) -> int:
     p.add_argument("--backend", default="mjx", help="Brax physics backend")
     p.add_argument("--trainer", choices=["sac", "ppo"], default=None,
                    help="train an expert first: sac (sample-efficient, CPU) or ppo (thousands of envs, GPU)")
-    p.add_argument("--env-steps", type=int, default=1_000_000, help="training environment steps")
-    p.add_argument("--num-envs", type=int, default=None, help="parallel environments (default: sac 4, ppo 2048)")
-    p.add_argument("--eval-every", type=int, default=50_000,
+    p.add_argument("--env-steps", type=positive_int, default=1_000_000, help="training environment steps")
+    p.add_argument("--num-envs", type=positive_int, default=None,
+                   help="parallel environments (default: sac 4, ppo 2048)")
+    p.add_argument("--eval-every", type=positive_int, default=50_000,
                    help="env steps per logged, checkpointed chunk (SAC also evaluates there)")
-    p.add_argument("--unroll-length", type=int, default=20, help="PPO: steps per environment per iteration")
+    p.add_argument("--unroll-length", type=positive_int, default=20, help="PPO: steps per environment per iteration")
     p.add_argument("--discount", type=float, default=0.97, help="PPO: discount gamma")
     p.add_argument("--entropy-cost", type=float, default=1e-2, help="PPO: entropy bonus weight")
     p.add_argument("--learning-rate", type=float, default=3e-4, help="PPO: Adam step size")

@@ -10,7 +10,7 @@ import jax
 import numpy as np
 
 import nail_jax as nj
-from experiments.common import Experiment, add_shared_arguments, load_dataset
+from experiments.common import Experiment, add_shared_arguments, load_dataset, positive_int
 from nail_jax import online
 from nail_jax.rl.sac import SACConfig
 from nail_jax.stats import mean_ci95, normalized_score
@@ -25,10 +25,11 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=f"python -m experiments.{algorithm}", description=doc,
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     add_shared_arguments(p)
-    p.add_argument("--env-steps", type=int, default=None,
+    p.add_argument("--env-steps", type=positive_int, default=None,
                    help="environment steps per seed (default 20M for Brax, 100k for pointmass)")
-    p.add_argument("--num-envs", type=int, default=128, help="parallel environments per seed")
-    p.add_argument("--rollout-length", type=int, default=8, help="vectorised env steps collected per iteration")
+    p.add_argument("--num-envs", type=positive_int, default=128, help="parallel environments per seed")
+    p.add_argument("--rollout-length", type=positive_int, default=8,
+                   help="vectorised env steps collected per iteration")
     p.add_argument("--warmup-steps", type=int, default=None,
                    help="vectorised random-action steps that seed the replay buffer (default: one iteration's)")
     p.add_argument("--policy-steps", type=int, default=128, help="SAC gradient steps per iteration")
@@ -59,7 +60,8 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
                        help="keep the policy's entropy above this many nats with a tuned multiplier on -log pi: a "
                             "number, 'auto' (minus the action dimension) or 'none'; NAIL's unstructured estimator "
                             "lets the entropy collapse without it")
-    p.add_argument("--eval-every", type=int, default=None, help="iterations between evaluations (default: ~20 in all)")
+    p.add_argument("--eval-every", type=positive_int, default=None,
+                   help="iterations between evaluations (default: ~20 in all)")
     p.add_argument("--transfer", action="store_true",
                    help="afterwards, train a fresh policy on the frozen learned reward for as many env steps and "
                         "report its true return")
@@ -79,6 +81,7 @@ def make_config(algorithm: str, args, env_name: str, ds, act_dim: int) -> online
     """The `OnlineConfig` of an online CLI run: iterations from --env-steps / (--num-envs x
     --rollout-length), evaluation every --eval-every iterations (default: 20 points).
     """
+    # The count flags are positive_int, so `or` below only replaces a flag that was not given (None).
     env_steps = args.env_steps or DEFAULT_ENV_STEPS.get(env_name, 20_000_000)
     per_iter = args.num_envs * args.rollout_length
     iterations = max(1, env_steps // per_iter)

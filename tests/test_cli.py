@@ -98,6 +98,22 @@ def test_cli_errors_name_the_problem(tmp_path, capsys, case, pattern):
     assert re.search(pattern, err), err
 
 
+@pytest.mark.parametrize("flag", ["--num-envs=0", "--rollout-length=-3", "--env-steps=0", "--eval-every=0",
+                                  "--episode-length=0"])
+def test_online_cli_refuses_counts_below_one_when_parsing(tmp_path, capsys, flag):
+    """Count flags are checked as they are parsed: --num-envs=0 used to end in a ZeroDivisionError, and
+    --env-steps=0 or --eval-every=0 silently ran the defaults."""
+    from experiments.online_common import build_parser
+
+    with pytest.raises(SystemExit) as e:
+        run("nail", "", ["--env=pointmass", f"--output-dir={tmp_path / 'out'}", flag],
+            parser=build_parser("nail", ""))
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument {flag.split('=')[0]}: expected a positive integer, found '{flag.split('=')[1]}'" in err
+    assert "Fix: pass 1 or more" in err and not (tmp_path / "out").exists()
+
+
 def test_cli_help_describes_every_flag():
     out = subprocess.run([sys.executable, "-m", "experiments.onail", "--help"], capture_output=True, text=True,
                          check=True).stdout

@@ -181,6 +181,30 @@ def test_bc_warm_start_starts_near_the_expert(pointmass):
         online.make_train(dataclasses.replace(cfg, bc_steps=-1), env, nj.load_demos("pointmass"))
 
 
+@pytest.mark.parametrize("field, value, pattern", [
+    ("sac.buffer_size", 0, "buffer_size: expected a positive integer, found 0"),
+    ("sac.num_envs", -4, "num_envs: expected a positive integer, found -4"),
+    ("sac.actor_lr", 0.0, "actor_lr: expected a positive learning rate"),
+    ("sac.gamma", 1.5, r"gamma: expected a discount in \[0, 1\)"),
+    ("sac.tau", 0.0, r"tau: expected a target-network step size in \(0, 1\]"),
+    ("gradient_penalty_weight", -1.0, "gradient_penalty_weight: expected a non-negative weight"),
+    ("warmup_steps", -1, "warmup_steps: expected an integer >= 0"),
+    ("disc_hidden", (64, 0), "disc_hidden: expected a tuple of positive layer widths"),
+    ("eval_every", 7, "eval_every: expected a divisor of iterations=40"),
+])
+def test_online_config_errors_name_the_field_before_tracing(pointmass, field, value, pattern):
+    """Every OnlineConfig field and its SACConfig's are range-checked by name (nail_jax.hyperparameters),
+    including those that used to be taken silently (a zero buffer, a negative penalty, a discount of 1.5)."""
+    env, demos = pointmass
+    cfg = tiny_config("nail")
+    if field.startswith("sac."):
+        cfg = dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, **{field[4:]: value}))
+    else:
+        cfg = dataclasses.replace(cfg, **{field: value})
+    with pytest.raises(nj.ConfigError, match=pattern):
+        online.make_train(cfg, env, demos)
+
+
 def test_true_terminal_observation_reaches_the_buffer_and_the_discriminator():
     """CounterEnv terminates at t = 3: the stored s' of the terminal step must be the real 103, not the
     auto-reset 100, and it must be marked terminated (no bootstrap), not truncated."""

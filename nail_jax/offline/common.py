@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from nail_jax import distributions, losses, networks
+from nail_jax import distributions, hyperparameters, losses, networks
 from nail_jax.errors import ConfigError, describe
 from nail_jax.precision import network_dtype
 
@@ -111,26 +111,6 @@ class Algorithm(NamedTuple):
         return distributions.sample(key, mean, log_std)[0]
 
 
-def check_config(config) -> None:
-    """Reject hyperparameters that cannot be right, naming the field and the fix."""
-    for f in dataclasses.fields(config):
-        v = getattr(config, f.name)
-        if f.name.endswith("_lr") or f.name == "lr":
-            if not (isinstance(v, (int, float)) and v > 0):
-                raise ConfigError(describe(f.name, "a positive learning rate", v, f"pass e.g. {f.name}=1e-4"))
-        if f.name.endswith("_steps") or f.name in ("batch_size",):
-            if not (isinstance(v, int) and v >= 1):
-                raise ConfigError(describe(f.name, "a positive integer", v, f"pass {f.name} >= 1"))
-        if f.name == "gamma" and not (0.0 <= v < 1.0):
-            raise ConfigError(describe("gamma", "a discount in [0, 1)", v, "pass e.g. gamma=0.99"))
-        if f.name == "hidden" and not (len(v) >= 1 and all(isinstance(h, int) and h > 0 for h in v)):
-            raise ConfigError(describe("hidden", "a tuple of positive layer widths", v, "pass e.g. (256, 256)"))
-        if f.name.endswith("_weight") and v < 0:
-            raise ConfigError(describe(f.name, "a non-negative weight", v, f"pass {f.name}=0 to disable"))
-        if f.name == "compute_dtype":
-            network_dtype(v)  # raises, naming the choices
-
-
 def make_config(config_cls, overrides: dict):
     """config_cls(**overrides), with unknown keys reported by name."""
     names = {f.name for f in dataclasses.fields(config_cls)}
@@ -138,7 +118,7 @@ def make_config(config_cls, overrides: dict):
     if unknown:
         raise ConfigError(describe("hyperparameters", f"names among {sorted(names)}", unknown, "check the spelling"))
     cfg = config_cls(**overrides)
-    check_config(cfg)
+    hyperparameters.check(cfg)
     return cfg
 
 

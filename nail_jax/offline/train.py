@@ -15,9 +15,10 @@ import jax.numpy as jnp
 
 from nail_jax import data as data_lib
 from nail_jax import envs as envs_lib
+from nail_jax import hyperparameters
 from nail_jax.deferred import run_chunks
 from nail_jax.errors import ConfigError, describe
-from nail_jax.precision import check_matmul_precision, network_dtype, with_matmul_precision
+from nail_jax.precision import network_dtype, with_matmul_precision
 from nail_jax.offline import bc
 from nail_jax.offline.api import ALGORITHMS, make_algorithm
 from nail_jax.offline.common import Algorithm, Batch, FrozenPolicyOutputs, OfflineState, Phase, make_config
@@ -289,14 +290,10 @@ def make_program(config: TrainConfig, dataset: data_lib.Dataset, env=None) -> Tr
     program's data then stacks them (`members`), so that one compiled program trains every member's seeds
     at once, each member as it would train alone (its own minibatches, validation split and normaliser)."""
     algo_config = config.resolved_algo()
-    check_matmul_precision(config.matmul_precision)
-    for field in ("iterations", "eval_every", "eval_episodes", "episode_length", "scan_unroll"):
-        v = getattr(config, field)
-        if not (isinstance(v, int) and v >= 1):
-            raise ConfigError(describe(field, "a positive integer", v, f"pass {field} >= 1"))
-    if config.iterations % config.eval_every:
-        raise ConfigError(describe("eval_every", f"a divisor of iterations={config.iterations}", config.eval_every,
-                                   "choose iterations as a multiple of eval_every"))
+    for cfg in (config, config.bc, algo_config):
+        if cfg is not None:
+            hyperparameters.check(cfg)
+    hyperparameters.check_divides(config.iterations, config.eval_every)
     several = isinstance(dataset, (list, tuple))
     datasets = list(dataset) if several else [dataset]
     if not datasets:

@@ -23,13 +23,14 @@ import optax
 
 from nail_jax import data as data_lib
 from nail_jax import envs as envs_lib
+from nail_jax import hyperparameters
 from nail_jax import networks
 from nail_jax.deferred import run_chunks
 from nail_jax.errors import ConfigError, describe
 from nail_jax.offline import bc as bc_lib
 from nail_jax.online import observations as obs_lib
 from nail_jax.online.reward_models import RewardModel, Samples, make_reward_model
-from nail_jax.precision import check_matmul_precision, with_matmul_precision
+from nail_jax.precision import with_matmul_precision
 from nail_jax.rl import sac as sac_lib
 from nail_jax.rl.vec_env import Transition
 
@@ -126,23 +127,9 @@ class OnlineMetrics(NamedTuple):
 
 def check_config(config: OnlineConfig) -> None:
     """Raise a ConfigError naming the field and the fix for any invalid `OnlineConfig` value."""
-    check_matmul_precision(config.matmul_precision)
-    for f in ("iterations", "rollout_length", "disc_steps", "disc_batch_size", "policy_steps", "eval_every",
-              "eval_episodes", "episode_length"):
-        v = getattr(config, f)
-        if not (isinstance(v, int) and v >= 1):
-            raise ConfigError(describe(f, "a positive integer", v, f"pass {f} >= 1"))
-    for f in ("warmup_steps", "bc_steps"):
-        v = getattr(config, f)
-        if not (isinstance(v, int) and v >= 0):
-            raise ConfigError(describe(f, "a non-negative integer", v, "pass 0 or more"))
-    if config.bc_lr <= 0:
-        raise ConfigError(describe("bc_lr", "a positive learning rate", config.bc_lr, "pass e.g. 1e-4"))
-    if config.iterations % config.eval_every:
-        raise ConfigError(describe("eval_every", f"a divisor of iterations={config.iterations}", config.eval_every,
-                                   "choose iterations as a multiple of eval_every"))
-    if config.disc_lr <= 0:
-        raise ConfigError(describe("disc_lr", "a positive learning rate", config.disc_lr, "pass e.g. 3e-4"))
+    hyperparameters.check(config, may_be_zero=("warmup_steps", "bc_steps"))
+    hyperparameters.check(config.sac)
+    hyperparameters.check_divides(config.iterations, config.eval_every)
 
 
 def expert_data(dataset: data_lib.Dataset, act_dim: int) -> ExpertData:

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from nail_jax import distributions, networks
+from nail_jax import distributions, hyperparameters, networks
 from nail_jax.data import Normalizer
 from nail_jax.rl.vec_env import VecEnvState, make_vec_env
 
@@ -132,6 +132,7 @@ def gae(reward: Array, value: Array, next_value: Array, terminated: Array, episo
 
 def make_ppo(config: PPOConfig, env) -> PPO:
     """PPO on `env` (any `nail_jax.envs` environment). Returns pure init / iteration functions."""
+    hyperparameters.check(config)
     obs_dim, act_dim = env.observation_size, env.action_size
     policy = networks.rl_policy(config, act_dim)
     value = networks.MLP(tuple(config.value_hidden), 1)

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from nail_jax import distributions, networks
+from nail_jax import distributions, hyperparameters, networks
 from nail_jax.errors import ConfigError, describe
 from nail_jax.rl import replay
 from nail_jax.rl.vec_env import Transition, VecEnvState, make_vec_env
@@ -90,6 +90,7 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
     maximises E[sum_t gamma^t (r - alpha KL(pi || pi~))]. Both read the auxiliary pytree `aux` passed to
     `update`. The prior is only ever evaluated at actions of the current policy, never at old buffer actions.
     """
+    hyperparameters.check(config)
     obs_dim, act_dim = env.observation_size, env.action_size
     policy = networks.rl_policy(config, act_dim)
     critic = networks.QCritic(tuple(config.hidden))
