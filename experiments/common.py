@@ -35,16 +35,25 @@ PAPER = {
 }
 
 
-def positive_int(text: str) -> int:
-    """argparse type of a count flag: refuses 0, negatives and non-integers when the flags are parsed, before
-    anything is loaded or traced (a count that defaults to None stays None: the default is not parsed)."""
-    try:
-        value = int(text)
-    except ValueError:
-        value = None
-    if value is None or value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, found {text!r}. Fix: pass 1 or more")
-    return value
+def _int_at_least(minimum: int, what: str) -> Callable[[str], int]:
+    """An argparse type: the integer written in a flag's text if it is >= `minimum`, else argparse's one-line
+    error (which names the flag) with the fix."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < minimum:
+            raise argparse.ArgumentTypeError(f"expected {what}, found {text!r}. Fix: pass {minimum} or more")
+        return value
+
+    return parse
+
+
+# argparse types: refuse bad values when the flags are parsed, before anything is loaded or traced (a flag
+# that defaults to None stays None: the default is not parsed).
+positive_int = _int_at_least(1, "a positive integer")  # counts: 0, negatives and non-integers are refused
+nonnegative_int = _int_at_least(0, "a non-negative integer")  # seeds: numpy's generators refuse negative ones
 
 
 def add_shared_arguments(p: argparse.ArgumentParser) -> None:
@@ -52,18 +61,21 @@ def add_shared_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--env", default=None,
                    help=f"environment name ({', '.join(nj.envs.ENV_NAMES)}) whose bundled demonstrations to use, "
                         "or a path to a dataset .npz (nail_jax, O-NAIL or ValueDice format)")
-    p.add_argument("--num-seeds", type=int, default=10, help="seeds trained in one vmapped call")
-    p.add_argument("--num-demos", type=int, nargs="+", default=None,
+    p.add_argument("--num-seeds", type=positive_int, default=10, help="seeds trained in one vmapped call")
+    p.add_argument("--num-demos", type=positive_int, nargs="+", default=None,
                    help="expert trajectories to use (default: all). Offline, several numbers (e.g. 1 4 16 50) train "
                         "one run per number in one compiled call, written to OUTPUT_DIR/<k>demos/")
-    p.add_argument("--eval-episodes", type=int, default=10, help="rollouts per evaluation (stochastic and deterministic)")
+    p.add_argument("--eval-episodes", type=positive_int, default=10,
+                   help="rollouts per evaluation (stochastic and deterministic)")
     p.add_argument("--episode-length", type=positive_int, default=None,
                    help="steps per evaluation rollout (default: the env's, 1000 for Brax)")
     p.add_argument("--backend", default="mjx", help="Brax physics backend")
     p.add_argument("--eval-env", default=None, help="environment to evaluate in, when a dataset file records none")
-    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256], help="hidden layer widths of all networks")
+    p.add_argument("--hidden", type=positive_int, nargs="+", default=[256, 256],
+                   help="hidden layer widths of all networks")
     p.add_argument("--gamma", type=float, default=0.99, help="discount")
-    p.add_argument("--seed", type=int, default=0, help="base seed: selects demos and derives the per-seed keys")
+    p.add_argument("--seed", type=nonnegative_int, default=0,
+                   help="base seed: selects demos and derives the per-seed keys")
     p.add_argument("--matmul-precision", choices=list(nj.precision.MATMUL_PRECISIONS), default="float32",
                    help="matmul input precision; parameters stay float32. Default float32 (exact); tensorfloat32 "
                         "doubles O-NAIL's GPU throughput (see README, Benchmarks); 'default' is the backend's choice")
@@ -77,14 +89,14 @@ def add_shared_arguments(p: argparse.ArgumentParser) -> None:
                    help="checkpoint after every evaluation as one msgpack file or as an orbax checkpoint directory")
     p.add_argument("--tensorboard", action="store_true", help="also log each evaluation to OUTPUT_DIR/tensorboard")
     p.add_argument("--wandb", action="store_true", help="also log each evaluation to Weights & Biases (if installed)")
-    p.add_argument("--devices", type=int, default=None,
+    p.add_argument("--devices", type=positive_int, default=None,
                    help="devices to shard the seeds over (default: all local devices that divide --num-seeds)")
     p.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first, for one run over several hosts (arguments are "
                         "detected on Slurm, Open MPI and TPU; elsewhere pass the three flags below)")
     p.add_argument("--coordinator-address", default=None, help="host:port of process 0, with --distributed")
-    p.add_argument("--num-processes", type=int, default=None, help="number of processes, with --distributed")
-    p.add_argument("--process-id", type=int, default=None, help="this process's index, with --distributed")
+    p.add_argument("--num-processes", type=positive_int, default=None, help="number of processes, with --distributed")
+    p.add_argument("--process-id", type=nonnegative_int, default=None, help="this process's index, with --distributed")
     p.add_argument("--resume", metavar="DIR", default=None,
                    help="continue the run in DIR from its last checkpoint, with the flags it was started with")
 
@@ -97,30 +109,33 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     add_shared_arguments(p)
     d = PAPER[algorithm]
-    p.add_argument("--iterations", type=int, default=d["iterations"],
+    p.add_argument("--iterations", type=positive_int, default=d["iterations"],
                    help="outer iterations" + (" (validation blocks of --actor-steps BC steps)" if algorithm == "bc"
                                              else " (each: --critic-steps then --actor-steps)"))
     if algorithm != "bc":
-        p.add_argument("--critic-steps", type=int, default=None, help="N_Q critic steps per iteration (paper default)")
-    p.add_argument("--actor-steps", type=int, default=None,
+        p.add_argument("--critic-steps", type=positive_int, default=None,
+                       help="N_Q critic steps per iteration (paper default)")
+    p.add_argument("--actor-steps", type=positive_int, default=None,
                    help="N_pi actor steps per iteration (paper default)" if algorithm != "bc"
                    else "BC steps between validation checks (500)")
-    p.add_argument("--eval-every", type=int, default=d["eval_every"], help="iterations between evaluations")
-    p.add_argument("--batch-size", type=int, default=256, help="minibatch size")
+    p.add_argument("--eval-every", type=positive_int, default=d["eval_every"], help="iterations between evaluations")
+    p.add_argument("--batch-size", type=positive_int, default=256, help="minibatch size")
     if algorithm != "bc":
         p.add_argument("--actor-lr", type=float, default=None, help="policy learning rate (paper default)")
         p.add_argument("--critic-lr", type=float, default=None, help="critic learning rate (paper default)")
         p.add_argument("--gradient-penalty", type=float, default=0.0, help="critic gradient-penalty weight")
-        p.add_argument("--bc-max-steps", type=int, default=100_000, help="max BC warm-start steps (early stopping)")
+        p.add_argument("--bc-max-steps", type=positive_int, default=100_000,
+                       help="max BC warm-start steps (early stopping)")
         p.add_argument("--compute-dtype", choices=list(nj.precision.COMPUTE_DTYPES), default="float32",
                        help="dtype of the policy and critic activations; parameters and losses stay float32")
     else:
         p.add_argument("--lr", type=float, default=1e-4, help="BC learning rate")
         p.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay")
-    p.add_argument("--bc-patience", type=int, default=20, help="validation checks without improvement before BC stops")
+    p.add_argument("--bc-patience", type=positive_int, default=20,
+                   help="validation checks without improvement before BC stops")
     p.add_argument("--init-states", choices=["all", "first"], default="all",
                    help="s0 of the critic: all expert states (O-NAIL) or the first state of each trajectory")
-    p.add_argument("--scan-unroll", type=int, default=1, help="gradient steps per lax.scan loop trip")
+    p.add_argument("--scan-unroll", type=positive_int, default=1, help="gradient steps per lax.scan loop trip")
     return p
 
 

@@ -22,7 +22,7 @@ from typing import Callable, NamedTuple
 
 import jax
 
-from experiments.common import device_kind, positive_int
+from experiments.common import device_kind, nonnegative_int, positive_int
 from nail_jax import data, envs, experts
 
 
@@ -35,7 +35,7 @@ def main(argv=None) -> int:
                    help="steps per trajectory (default: the env's)")
     p.add_argument("--noise-std", type=float, default=0.1, help="std of the expert's Gaussian action noise")
     p.add_argument("--deterministic", action="store_true", help="record the noiseless expert")
-    p.add_argument("--seed", type=int, default=0, help="PRNG seed")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="PRNG seed")
     p.add_argument("--output", default=None, help="output .npz (default: the bundled package data path)")
     p.add_argument("--backend", default="mjx", help="Brax physics backend")
     p.add_argument("--trainer", choices=["sac", "ppo"], default=None,

@@ -10,7 +10,7 @@ import jax
 import numpy as np
 
 import nail_jax as nj
-from experiments.common import Experiment, add_shared_arguments, load_dataset, positive_int
+from experiments.common import Experiment, add_shared_arguments, load_dataset, nonnegative_int, positive_int
 from nail_jax import online
 from nail_jax.rl.sac import SACConfig
 from nail_jax.stats import mean_ci95, normalized_score
@@ -30,16 +30,16 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--num-envs", type=positive_int, default=128, help="parallel environments per seed")
     p.add_argument("--rollout-length", type=positive_int, default=8,
                    help="vectorised env steps collected per iteration")
-    p.add_argument("--warmup-steps", type=int, default=None,
+    p.add_argument("--warmup-steps", type=nonnegative_int, default=None,
                    help="vectorised random-action steps that seed the replay buffer (default: one iteration's)")
-    p.add_argument("--policy-steps", type=int, default=128, help="SAC gradient steps per iteration")
-    p.add_argument("--bc-steps", type=int, default=0,
+    p.add_argument("--policy-steps", type=positive_int, default=128, help="SAC gradient steps per iteration")
+    p.add_argument("--bc-steps", type=nonnegative_int, default=0,
                    help="behavioural-cloning steps on the demonstrations before the first rollout (the paper's "
                         "remedy for non-overlapping support; needs expert actions)")
-    p.add_argument("--disc-steps", type=int, default=8, help="discriminator gradient steps per iteration")
+    p.add_argument("--disc-steps", type=positive_int, default=8, help="discriminator gradient steps per iteration")
     p.add_argument("--disc-lr", type=float, default=3e-4, help="discriminator learning rate")
-    p.add_argument("--batch-size", type=int, default=256, help="SAC and discriminator minibatch size")
-    p.add_argument("--buffer-size", type=int, default=1_000_000, help="replay buffer transitions per seed")
+    p.add_argument("--batch-size", type=positive_int, default=256, help="SAC and discriminator minibatch size")
+    p.add_argument("--buffer-size", type=positive_int, default=1_000_000, help="replay buffer transitions per seed")
     p.add_argument("--actor-lr", type=float, default=3e-4, help="policy learning rate")
     p.add_argument("--critic-lr", type=float, default=3e-4, help="soft Q learning rate")
     p.add_argument("--gradient-penalty", type=float, default=0.0, help="discriminator gradient-penalty weight")

@@ -40,6 +40,7 @@ import time
 
 
 import nail_jax as nj
+from experiments.common import nonnegative_int, positive_int
 from experiments.plot import read_metrics
 from nail_jax import io as nio
 
@@ -304,12 +305,12 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="runs/paper", help="grid folder, one sub-folder per configuration")
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     p.add_argument("--envs", nargs="+", default=list(ENVS))
-    p.add_argument("--num-demos", type=int, nargs="+", default=list(DEMOS))
-    p.add_argument("--num-seeds", type=int, default=10)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--num-demos", type=positive_int, nargs="+", default=list(DEMOS))
+    p.add_argument("--num-seeds", type=positive_int, default=10)
+    p.add_argument("--seed", type=nonnegative_int, default=0)
     p.add_argument("--no-ablation", dest="ablation", action="store_false",
                    help="skip the O-NAIL N_pi/N_Q = 1/5 ablation")
-    p.add_argument("--ablation-demos", type=int, nargs="+", default=[max(DEMOS)],
+    p.add_argument("--ablation-demos", type=positive_int, nargs="+", default=[max(DEMOS)],
                    help="numbers of demos at which the ablation runs (default: 50 only; it costs as much as "
                         "a ValueDice configuration)")
     p.add_argument("--preset", choices=sorted(PRESETS), default="paper")

@@ -21,6 +21,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import nail_jax as nj  # noqa: E402
+from experiments.common import nonnegative_int, positive_int  # noqa: E402
 from nail_jax.errors import NailError  # noqa: E402
 
 
@@ -93,13 +94,13 @@ def main(argv=None) -> int:
     p.add_argument("--policy", default=None, help="a policy .msgpack instead of RUN_DIR's")
     p.add_argument("--env", default=None, help="environment (default: the run's)")
     p.add_argument("--backend", default=None, help="Brax backend (default: the run's, else mjx)")
-    p.add_argument("--seed-index", type=int, default=0, help="which seed's policy of a multi-seed run")
-    p.add_argument("--steps", type=int, default=300, help="rollout steps (stops early at termination)")
+    p.add_argument("--seed-index", type=nonnegative_int, default=0, help="which seed's policy of a multi-seed run")
+    p.add_argument("--steps", type=positive_int, default=300, help="rollout steps (stops early at termination)")
     p.add_argument("--deterministic", action="store_true", help="act with tanh(mean)")
-    p.add_argument("--width", type=int, default=320)
-    p.add_argument("--height", type=int, default=240)
-    p.add_argument("--fps", type=int, default=30)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--width", type=positive_int, default=320)
+    p.add_argument("--height", type=positive_int, default=240)
+    p.add_argument("--fps", type=positive_int, default=30)
+    p.add_argument("--seed", type=nonnegative_int, default=0)
     p.add_argument("--out", default=None, help="output .gif or .mp4 (default RUN_DIR/rollout.gif)")
     args = p.parse_args(argv)
     try:

@@ -22,6 +22,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from nail_jax.errors import DatasetError, describe
+from nail_jax.hyperparameters import check_seed
 
 ACTION_BOUND_TOLERANCE = 1e-5
 
@@ -338,6 +339,7 @@ def select_trajectories(ds: Dataset, k: int, seed: int = 0) -> Dataset:
     if not 1 <= k <= ids.size:
         raise DatasetError(describe("num_demos", f"1 <= num_demos <= {ids.size} (trajectories in the dataset)",
                                     k, f"pass --num-demos between 1 and {ids.size}"))
+    check_seed("seed", seed)
     chosen = np.sort(np.random.default_rng(seed).choice(ids, size=k, replace=False))
     out = ds.take(np.isin(ds.transitions.episode_id, chosen))
     out.metadata["selected_episodes"] = chosen.tolist()
@@ -352,6 +354,7 @@ def split_by_trajectory(ds: Dataset, val_fraction: float, seed: int = 0) -> tupl
     """
     if not 0.0 < val_fraction < 1.0:
         raise DatasetError(describe("val_fraction", "a fraction in (0, 1)", val_fraction, "use e.g. 0.1"))
+    check_seed("seed", seed)
     ids = np.unique(ds.transitions.episode_id)
     if ids.size == 1:
         n = len(ds)

@@ -3,8 +3,9 @@
 One rule per kind of field, so that `ONAILConfig`, `BCConfig`, `TrainConfig`, `OnlineConfig`, `SACConfig`
 and `PPOConfig` refuse the same nonsense with the same message: a learning rate is positive, a count of
 steps, samples or environments is a positive integer, a discount lies in [0, 1), layer widths are
-positive, a penalty weight is non-negative. A value that a rule rejects raises a ConfigError naming the
-field, the value found and the fix (`nail_jax.errors.describe`), before anything is traced.
+positive, a penalty weight is non-negative, a seed is a non-negative integer. A value that a rule rejects
+raises a ConfigError naming the field, the value found and the fix (`nail_jax.errors.describe`), before
+anything is traced.
 """
 from __future__ import annotations
 
@@ -29,6 +30,13 @@ def check_count(name: str, value, minimum: int = 1) -> None:
         raise ConfigError(describe(name, f"an integer >= {minimum}", value, f"pass {minimum} or more"))
 
 
+def check_seed(name: str, value) -> None:
+    """Raise a ConfigError unless `value` is an integer >= 0: numpy's generators, which draw the demos and the
+    train/validation split, refuse negative seeds."""
+    if not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):
+        raise ConfigError(describe(name, "a non-negative integer", value, "pass 0 or more"))
+
+
 def check_divides(iterations: int, eval_every: int) -> None:
     """Evaluation points fall every `eval_every` iterations, so it must divide `iterations`."""
     if iterations % eval_every:
@@ -39,7 +47,7 @@ def check_divides(iterations: int, eval_every: int) -> None:
 def check(config, may_be_zero: tuple[str, ...] = ()) -> None:
     """Check every field of the dataclass `config` whose name has a rule; `may_be_zero` names counts for
     which 0 means "off" (e.g. OnlineConfig's `warmup_steps`, `bc_steps`). Fields without a rule (nested
-    configs, names of algorithms, seeds, optional floats) are the owner's to check."""
+    configs, names of algorithms, optional floats) are the owner's to check."""
     for field in dataclasses.fields(config):
         name, v = field.name, getattr(config, field.name)
         if name in may_be_zero:
@@ -65,6 +73,8 @@ def check(config, may_be_zero: tuple[str, ...] = ()) -> None:
             if not (isinstance(v, (int, float)) and v > 0):
                 raise ConfigError(describe(name, "a positive temperature (it is learned as log alpha)", v,
                                            "pass e.g. init_alpha=1.0"))
+        elif name == "seed" or name.endswith("_seed"):
+            check_seed(name, v)
         elif name == "compute_dtype":
             network_dtype(v)  # raises, naming the choices
         elif name == "matmul_precision":

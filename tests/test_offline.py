@@ -8,6 +8,7 @@ import nail_jax as nj
 from nail_jax import ConfigError
 from nail_jax.offline import bc
 from nail_jax.offline.train import sample_batch
+from tests.helpers import synthetic_dataset
 
 SMALL = dict(hidden=(16, 16), batch_size=8)
 
@@ -188,6 +189,20 @@ def test_config_errors():
         nj.make_update_fn("bc", 0, 1)
     with pytest.raises(ConfigError, match="kl"):
         nj.make_update_fn("onail", 3, 1, kl="exact")
+
+
+def test_negative_seeds_are_refused_by_name():
+    """numpy's generators, which draw the demos and the train/validation split, refuse negative seeds with a
+    bare "expected non-negative integer" from deep inside the loader; the library names the seed first."""
+    ds = synthetic_dataset()
+    with pytest.raises(ConfigError, match="seed: expected a non-negative integer, found -1. Fix: pass 0 or more"):
+        nj.data.select_trajectories(ds, 2, -1)
+    with pytest.raises(ConfigError, match="seed: expected a non-negative integer, found -3"):
+        nj.data.split_by_trajectory(ds, 0.2, -3)
+    with pytest.raises(ConfigError, match="split_seed: expected a non-negative integer, found -1"):
+        nj.make_train(nj.TrainConfig(algorithm="bc", split_seed=-1), ds, nj.envs.make_env("pointmass"))
+    assert nj.data.select_trajectories(ds, 2, 0).metadata["selected_episodes"] == \
+        nj.data.select_trajectories(ds, 2, 0).metadata["selected_episodes"]
 
 
 def test_wrong_batch_shape_is_rejected():
