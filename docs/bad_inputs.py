@@ -11,6 +11,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import nail_jax as nj  # noqa: E402
+from nail_jax import checkpoint  # noqa: E402
 from experiments.common import run  # noqa: E402
 from tests.helpers import synthetic_dataset  # noqa: E402
 
@@ -52,10 +53,13 @@ nj.data.save(synthetic_dataset(obs_dim=5), os.path.join(d, "dim5.npz"))
 os.makedirs(os.path.join(d, "run"))
 open(os.path.join(d, "run", "config.json"), "w").write("{}")
 open(os.path.join(d, "bad.hdf5"), "wb").write(b"not hdf5")
+checkpoint.save(os.path.join(d, "ckpt.msgpack"), {"w": np.ones(3, np.float32)})
+expert = open(nj.data.bundled_path("hopper").replace(".npz", "_expert.msgpack"), "rb").read()
+open(os.path.join(d, "cut.msgpack"), "wb").write(expert[:100])
 os.environ["MINARI_DATASETS_PATH"] = d
 import nail_jax.data_formats  # noqa: E402,F401
 import nail_jax.online  # noqa: E402,F401
-TESTS = {'obs dim differs from the environment': 'test_data::test_validation_errors_name_the_problem', 'obs dim differs (CLI)': 'test_cli::test_cli_errors_name_the_problem[obs_dim]', 'NaN in a dataset': 'test_data::test_validation_errors_name_the_problem, test_cli::…[nan]', 'actions outside [-1, 1]': 'test_data::test_validation_errors_name_the_problem, test_cli::…[action_bounds]', 'empty dataset': 'test_data::test_validation_errors_name_the_problem', 'truncated file': 'test_data::test_file_errors', 'empty file': 'test_data::test_file_errors', 'wrong array rank': 'test_data::test_validation_errors_name_the_problem', 'unknown environment': 'test_cli::…[unknown_env]', 'unknown algorithm': 'test_offline::test_config_errors', 'unknown hyperparameter': 'test_offline::test_config_errors', 'negative learning rate': 'test_offline::test_config_errors', 'gamma outside [0, 1)': 'test_offline::test_config_errors', 'batch larger than the dataset': 'test_offline::test_make_train_rejects_bad_inputs', '--num-demos larger than the dataset': 'test_data::test_select_trajectories_by_seed, test_cli::…[too_many_demos]', 'no bundled demos for an env': 'test_data::test_file_errors', 'output dir holds another run': 'test_cli::test_cli_tiny_run_writes_all_outputs', '--resume of a folder with no run': 'test_resume::test_checkpoint_errors', 'D4RL file that is not hdf5': 'test_ecosystem::test_d4rl_hdf5_mapping', 'Minari dataset that is not there': 'test_ecosystem::test_minari_export_and_load_round_trip', 'AIRL from demonstrations without actions': 'test_online::test_airl_needs_expert_actions', 'estimator the algorithm lacks': 'test_online::test_airl_needs_expert_actions', 'SAC hyperparameter out of range (online)': 'test_online::test_online_config_errors_name_the_field_before_tracing', 'count flag below 1 (CLI)': 'test_cli::test_online_cli_refuses_counts_below_one_when_parsing', 'negative seed': 'test_offline::test_negative_seeds_are_refused_by_name', 'negative seed (CLI)': 'test_cli::test_cli_refuses_bad_seeds_and_counts_when_parsing'}
+TESTS = {'obs dim differs from the environment': 'test_data::test_validation_errors_name_the_problem', 'obs dim differs (CLI)': 'test_cli::test_cli_errors_name_the_problem[obs_dim]', 'NaN in a dataset': 'test_data::test_validation_errors_name_the_problem, test_cli::…[nan]', 'actions outside [-1, 1]': 'test_data::test_validation_errors_name_the_problem, test_cli::…[action_bounds]', 'empty dataset': 'test_data::test_validation_errors_name_the_problem', 'truncated file': 'test_data::test_file_errors', 'empty file': 'test_data::test_file_errors', 'wrong array rank': 'test_data::test_validation_errors_name_the_problem', 'unknown environment': 'test_cli::…[unknown_env]', 'unknown algorithm': 'test_offline::test_config_errors', 'unknown hyperparameter': 'test_offline::test_config_errors', 'negative learning rate': 'test_offline::test_config_errors', 'gamma outside [0, 1)': 'test_offline::test_config_errors', 'batch larger than the dataset': 'test_offline::test_make_train_rejects_bad_inputs', '--num-demos larger than the dataset': 'test_data::test_select_trajectories_by_seed, test_cli::…[too_many_demos]', 'no bundled demos for an env': 'test_data::test_file_errors', 'output dir holds another run': 'test_cli::test_cli_tiny_run_writes_all_outputs', '--resume of a folder with no run': 'test_resume::test_checkpoint_errors', 'D4RL file that is not hdf5': 'test_ecosystem::test_d4rl_hdf5_mapping', 'Minari dataset that is not there': 'test_ecosystem::test_minari_export_and_load_round_trip', 'AIRL from demonstrations without actions': 'test_online::test_airl_needs_expert_actions', 'estimator the algorithm lacks': 'test_online::test_airl_needs_expert_actions', 'SAC hyperparameter out of range (online)': 'test_online::test_online_config_errors_name_the_field_before_tracing', 'count flag below 1 (CLI)': 'test_cli::test_online_cli_refuses_counts_below_one_when_parsing', 'negative seed': 'test_offline::test_negative_seeds_are_refused_by_name', 'negative seed (CLI)': 'test_cli::test_cli_refuses_bad_seeds_and_counts_when_parsing', 'truncated policy file': 'test_cli::test_saved_policy_loads_and_acts', 'checkpoint passed as a policy': 'test_cli::test_saved_policy_loads_and_acts'}
 cases = [
     ("obs dim differs from the environment", lambda: nj.data.validate(ds, obs_dim=27)),
     ("obs dim differs (CLI)", lambda: cli([f"--env={d}/dim5.npz", f"--output-dir={d}/o1"])),
@@ -89,6 +93,8 @@ cases = [
     ("count flag below 1 (CLI)", lambda: cli(["--env=pointmass", "--num-envs=0"], algorithm="nail")),
     ("negative seed", lambda: nj.data.select_trajectories(ds, 2, seed=-1)),
     ("negative seed (CLI)", lambda: cli(["--env=pointmass", "--seed=-1"])),
+    ("truncated policy file", lambda: nj.load_policy(f"{d}/cut.msgpack")),
+    ("checkpoint passed as a policy", lambda: nj.load_policy(f"{d}/ckpt.msgpack")),
 ]
 print("| bad input | message | test |")
 print("|---|---|---|")

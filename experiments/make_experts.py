@@ -91,10 +91,10 @@ def _training_record(params_path: str, env_name: str) -> dict:
     """What the expert file says about its training, plus the last line of its SAC log if one lies beside it."""
     import json
 
-    from flax import serialization
+    from nail_jax.io import read_msgpack
 
-    with open(params_path, "rb") as f:
-        rec = json.loads(serialization.msgpack_restore(f.read())["meta"])
+    rec = json.loads(read_msgpack(params_path, "from_params", "pass an expert's .msgpack",
+                                  "the file is incomplete; copy it again")["meta"])
     log = os.path.join(os.path.dirname(params_path), f"{env_name}_{rec.get('trainer', 'sac')}_log.jsonl")
     if os.path.exists(log):
         with open(log) as f:

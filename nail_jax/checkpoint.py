@@ -13,7 +13,7 @@ import numpy as np
 from flax import serialization
 
 from nail_jax.errors import NailError
-from nail_jax.io import atomic_write_bytes
+from nail_jax.io import atomic_write_bytes, read_msgpack
 
 
 def _is_key(x) -> bool:
@@ -33,15 +33,8 @@ def save(path: str, tree: Any, extra: dict | None = None) -> None:
 
 def load(path: str, template: Any) -> tuple[Any, dict]:
     """Read a checkpoint into the structure of `template` (arrays or ShapeDtypeStructs). Returns (tree, extra)."""
-    if not os.path.exists(path):
-        raise NailError(f"checkpoint: expected {path!r} to exist, found no file. Fix: resume a run folder that "
-                        "wrote checkpoint.msgpack (runs save one after every evaluation).")
-    try:
-        with open(path, "rb") as f:
-            payload = serialization.msgpack_restore(f.read())
-    except Exception as e:  # msgpack raises several types on truncated input
-        raise NailError(f"checkpoint: expected a complete msgpack file, found an unreadable {path!r} ({e}). "
-                        "Fix: the file is truncated; restart the run with --overwrite.") from e
+    payload = read_msgpack(path, "checkpoint", "resume a run folder that wrote checkpoint.msgpack (runs save one "
+                           "after every evaluation).", "the file is truncated; restart the run with --overwrite.")
     leaves_t, treedef = jax.tree.flatten(template)
     if payload["num_leaves"] != len(leaves_t):
         raise NailError(f"checkpoint: expected {len(leaves_t)} arrays for this configuration, found "

@@ -10,6 +10,8 @@ import jax
 import numpy as np
 from flax import serialization
 
+from nail_jax.errors import NailError, describe
+
 
 def atomic_write_bytes(path: str, payload: bytes) -> None:
     """Write to a temporary file in the same folder, then rename: readers never see a partial file."""
@@ -62,6 +64,26 @@ def save_policy(path: str, policy_params, normalizer, act_dim: int, hidden, extr
     atomic_write_bytes(path, serialization.msgpack_serialize(payload))
 
 
+def read_msgpack(path: str, what: str, missing_fix: str, unreadable_fix: str) -> dict:
+    """The payload (a dict) of the msgpack file at `path`: a policy or a checkpoint. A NailError naming
+    `what`, the file and the fix when there is no such file, or it is empty, truncated or not msgpack."""
+    if not os.path.isfile(path):
+        raise NailError(describe(what, f"{path!r} to exist", "no file", missing_fix))
+    try:
+        with open(path, "rb") as f:
+            payload = serialization.msgpack_restore(f.read())
+    except Exception as e:  # msgpack raises several types on truncated input
+        raise NailError(describe(what, "a complete msgpack file", f"an unreadable {path!r} ({e})",
+                                 unreadable_fix)) from e
+    if not isinstance(payload, dict):
+        raise NailError(describe(what, "a msgpack file holding a dict", f"a {type(payload).__name__} in {path!r}",
+                                 unreadable_fix))
+    return payload
+
+
+_POLICY_KEYS = ("params", "obs_mean", "obs_std", "meta")
+
+
 def load_policy(path: str, seed_index: int | None = None) -> Callable:
     """`act(obs, key, deterministic=False) -> action` of a saved policy, raw observations in.
 
@@ -71,13 +93,22 @@ def load_policy(path: str, seed_index: int | None = None) -> Callable:
 
     from nail_jax import distributions, networks
 
-    with open(path, "rb") as f:
-        payload = serialization.msgpack_restore(f.read())
+    payload = read_msgpack(path, "policy", "pass a run's policy.msgpack (runs write it when they finish)",
+                           "the file is incomplete (runs write policies atomically, so it was cut elsewhere, e.g. "
+                           "by a copy); copy it again or rerun")
+    if any(k not in payload for k in _POLICY_KEYS):
+        raise NailError(describe("policy", f"a file written by nail_jax.io.save_policy (keys {list(_POLICY_KEYS)})",
+                                 f"keys {sorted(payload)} in {path!r}",
+                                 "pass a run's policy.msgpack, not its checkpoint.msgpack"))
     meta = json.loads(payload["meta"])
     params = payload["params"]
     n_seeds = meta.get("num_seeds")
     if n_seeds is not None:
-        params = jax.tree.map(lambda x: x[seed_index or 0], params)
+        i = seed_index or 0
+        if not (isinstance(i, (int, np.integer)) and 0 <= i < n_seeds):
+            raise NailError(describe("seed_index", f"an integer in [0, {n_seeds}) (the seeds in {path!r})",
+                                     seed_index, f"pass --seed-index between 0 and {n_seeds - 1}"))
+        params = jax.tree.map(lambda x: x[i], params)
     policy = networks.TanhGaussianPolicy(meta["act_dim"], tuple(meta["hidden"]),
                                          log_std_max=meta.get("log_std_max", 0.0))
     mean_, std_ = jnp.asarray(payload["obs_mean"]), jnp.asarray(payload["obs_std"])

@@ -57,6 +57,18 @@ def test_saved_policy_loads_and_acts(tmp_path):
     act = load_policy(str(out / "policy.msgpack"), seed_index=1)
     a = np.asarray(act(np.zeros(4, np.float32), deterministic=True))
     assert a.shape == (2,) and np.all(np.abs(a) <= 1)
+    # the wrong file, a seed the run lacks, a cut copy: errors that name the problem and the fix
+    from nail_jax.errors import NailError
+
+    with pytest.raises(NailError, match=r"seed_index: expected an integer in \[0, 2\).*Fix: pass --seed-index"):
+        load_policy(str(out / "policy.msgpack"), seed_index=2)
+    with pytest.raises(NailError, match="policy: expected a file written by .*Fix: pass a run's policy.msgpack, not"):
+        load_policy(str(out / "checkpoint.msgpack"))
+    (tmp_path / "cut.msgpack").write_bytes((out / "policy.msgpack").read_bytes()[:100])
+    with pytest.raises(NailError, match="policy: expected a complete msgpack file, found an unreadable .*Fix:"):
+        load_policy(str(tmp_path / "cut.msgpack"))
+    with pytest.raises(NailError, match="policy: expected .* to exist, found no file"):
+        load_policy(str(tmp_path / "none.msgpack"))
 
 
 def _write(tmp_path, name, ds):
