@@ -116,3 +116,32 @@ def test_checkpoint_errors(tmp_path):
     with pytest.raises(NailError, match="expected shape"):
         checkpoint.load(str(tmp_path / "c.msgpack"), {"w": jnp.ones(4)})
     assert run("onail", "", ["--resume", str(tmp_path / "nowhere")]) == 2
+
+
+def test_interrupted_online_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
+    """An online run's checkpoint holds the replay buffer, the environments' states, the discriminator, pi~
+    and the keys: stopped by SIGTERM after its first evaluation and resumed, it must write the uninterrupted
+    run's curve and policy byte for byte. (The signal is sent from inside the run's first write of
+    metrics.csv, so the stop falls at the same evaluation every time.)"""
+    from experiments import common
+    from experiments.online_common import main
+
+    args = ["--env=pointmass", "--num-seeds=2", "--env-steps=1200", "--num-envs=4", "--rollout-length=25",
+            "--warmup-steps=25", "--policy-steps=20", "--disc-steps=4", "--hidden", "16", "16", "--batch-size=32",
+            "--buffer-size=2000", "--eval-every=4", "--eval-episodes=2"]
+    ref, out = tmp_path / "ref", tmp_path / "run"
+    assert main("nail", "", [f"--output-dir={ref}"] + args) == 0
+    write, sent = common.nio.atomic_write_text, []
+
+    def write_then_signal(path, text):
+        write(path, text)
+        if path.endswith("metrics.csv") and not sent:
+            sent.append(path)
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(common.nio, "atomic_write_text", write_then_signal)
+    assert main("nail", "", [f"--output-dir={out}"] + args) == 130
+    monkeypatch.undo()
+    assert _chunks_done(out / "checkpoint.msgpack") == 1 and not (out / "summary.json").exists()
+    assert main("nail", "", ["--resume", str(out)]) == 0
+    _same_results(ref, out)
