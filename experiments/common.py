@@ -70,7 +70,8 @@ def add_shared_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episode-length", type=positive_int, default=None,
                    help="steps per evaluation rollout (default: the env's, 1000 for Brax)")
     p.add_argument("--backend", default="mjx", help="Brax physics backend")
-    p.add_argument("--eval-env", default=None, help="environment to evaluate in, when a dataset file records none")
+    p.add_argument("--eval-env", default=None,
+                   help="environment to evaluate a dataset file's policy in (default: the one the file records)")
     p.add_argument("--hidden", type=positive_int, nargs="+", default=[256, 256],
                    help="hidden layer widths of all networks")
     p.add_argument("--gamma", type=float, default=0.99, help="discount")
@@ -152,6 +153,10 @@ def resolve_dataset(args) -> tuple[nj.Dataset, str]:
     if args.env not in nj.envs.ENV_NAMES:
         raise nj.ConfigError(f"env: expected one of {list(nj.envs.ENV_NAMES)} or a dataset path, found {args.env!r}. "
                              "Fix: check the spelling, or pass --env=/path/to/dataset.npz")
+    if args.eval_env not in (None, args.env):  # the bundled demos are of their own env: say so, not ignore it
+        raise nj.ConfigError(nj.errors.describe(
+            "--eval-env", f"no other environment than the bundled demos' own ({args.env!r})", repr(args.eval_env),
+            "drop --eval-env, or pass --env=/path/to/dataset.npz to evaluate a dataset in another environment"))
     return nj.load_demos(args.env), args.env
 
 

@@ -22,7 +22,7 @@ import numpy as np  # noqa: E402
 
 import nail_jax as nj  # noqa: E402
 from experiments.common import nonnegative_int, positive_int  # noqa: E402
-from nail_jax.errors import NailError  # noqa: E402
+from nail_jax.errors import NailError, describe  # noqa: E402
 
 
 def rollout_states(env, act, key, steps: int, deterministic: bool):
@@ -106,7 +106,11 @@ def main(argv=None) -> int:
     try:
         cfg = {}
         if args.run_dir:
-            with open(os.path.join(args.run_dir, "config.json")) as f:
+            path = os.path.join(args.run_dir, "config.json")
+            if not os.path.isfile(path):
+                raise NailError(describe("RUN_DIR", "a run folder holding config.json", f"no {path!r}",
+                                         "pass the --output-dir of a run, or --policy and --env"))
+            with open(path) as f:
                 cfg = json.load(f)
         policy_path = args.policy or (args.run_dir and os.path.join(args.run_dir, "policy.msgpack"))
         env_name = args.env or cfg.get("env")

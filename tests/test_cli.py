@@ -83,6 +83,7 @@ def _write(tmp_path, name, ds):
     ("action_bounds", "values in \\[-1, 1\\]"),
     ("unknown_env", "env: expected one of"),
     ("too_many_demos", "num_demos: expected 1 <= num_demos <= 6"),
+    ("eval_env_of_bundled_demos", "--eval-env: expected no other environment than the bundled demos' own"),
 ])
 def test_cli_errors_name_the_problem(tmp_path, capsys, case, pattern):
     ds = synthetic_dataset(num_traj=6, obs_dim=4)
@@ -99,6 +100,8 @@ def test_cli_errors_name_the_problem(tmp_path, capsys, case, pattern):
         env_arg = _write(tmp_path, "d.npz", data.Dataset(ds.transitions._replace(action=act), ds.metadata))
     elif case == "unknown_env":
         env_arg = "antt"
+    elif case == "eval_env_of_bundled_demos":  # used to be ignored without a word
+        env_arg, extra = "pointmass", ["--eval-env=ant"]
     elif case == "too_many_demos":
         env_arg = _write(tmp_path, "d.npz", ds)
         extra = ["--num-demos=7"]

@@ -164,7 +164,7 @@ def test_iqm_and_bootstrap():
 
 
 @pytest.mark.slow
-def test_brax_gymnasium_adapter_and_headless_render(tmp_path):
+def test_brax_gymnasium_adapter_and_headless_render(tmp_path, capsys):
     env = JaxEnv("hopper", episode_length=50)
     check_env(env, skip_render_check=True)
     try:
@@ -175,6 +175,8 @@ def test_brax_gymnasium_adapter_and_headless_render(tmp_path):
         pytest.skip(f"no headless OpenGL (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {e}")
     from experiments import render
 
+    assert render.main([str(tmp_path / "nowhere")]) == 2  # a folder without a run: a one-line error
+    assert "RUN_DIR: expected a run folder holding config.json" in capsys.readouterr().err
     act = nj.load_policy(nj.data.bundled_path("hopper").replace(".npz", "_expert.msgpack"))
     qpos, qvel, _ = render.rollout_states(env._env, act, jax.random.key(0), 5, True)
     frames = render.render_frames(env._env.sys.mj_model, qpos, qvel, 64, 48)
