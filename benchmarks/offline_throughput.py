@@ -28,6 +28,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run as a script too
 import nail_jax as nj
 from benchmarks.timing import compile_seconds
+from experiments.argtypes import nonnegative_int, positive_int
 from experiments.common import cpu_name, device_kind
 from nail_jax.io import atomic_write_json
 from nail_jax.offline.train import DeviceData, run_iteration, sample_batch, uses_pi_tilde_tables
@@ -140,26 +141,28 @@ def main(argv=None):
     """Run the sweep of the module docstring, print its table and write the JSON to --out (after each row)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--algorithms", nargs="+", default=["onail", "valuedice", "bc"])
-    p.add_argument("--seeds", type=int, nargs="+", default=[1, 8, 64, 256])
-    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
-    p.add_argument("--batch-size", type=int, default=256)
-    p.add_argument("--obs-dim", type=int, default=27)
-    p.add_argument("--act-dim", type=int, default=8)
-    p.add_argument("--dataset-size", type=int, default=50_000)
-    p.add_argument("--critic-steps", type=int, default=100, help="ONAIL N_Q of the timed iteration")
-    p.add_argument("--actor-steps", type=int, default=1000, help="ONAIL N_pi of the timed iteration")
-    p.add_argument("--fused-steps", type=int, default=2200, help="approximate gradient steps per timed fused call")
-    p.add_argument("--loop-steps", type=int, default=50, help="steps per seed timed in the Python loop")
-    p.add_argument("--loop-max-seeds", type=int, default=64, help="largest seed count timed in the loop")
-    p.add_argument("--sequential-max-seeds", type=int, default=8, help="largest seed count run one after another")
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--seeds", type=positive_int, nargs="+", default=[1, 8, 64, 256])
+    p.add_argument("--hidden", type=positive_int, nargs="+", default=[256, 256])
+    p.add_argument("--batch-size", type=positive_int, default=256)
+    p.add_argument("--obs-dim", type=positive_int, default=27)
+    p.add_argument("--act-dim", type=positive_int, default=8)
+    p.add_argument("--dataset-size", type=positive_int, default=50_000)
+    p.add_argument("--critic-steps", type=positive_int, default=100, help="ONAIL N_Q of the timed iteration")
+    p.add_argument("--actor-steps", type=positive_int, default=1000, help="ONAIL N_pi of the timed iteration")
+    p.add_argument("--fused-steps", type=positive_int, default=2200,
+                   help="approximate gradient steps per timed fused call")
+    p.add_argument("--loop-steps", type=positive_int, default=50, help="steps per seed timed in the Python loop")
+    p.add_argument("--loop-max-seeds", type=nonnegative_int, default=64, help="largest seed count timed in the loop")
+    p.add_argument("--sequential-max-seeds", type=nonnegative_int, default=8,
+                   help="largest seed count run one after another")
+    p.add_argument("--repeats", type=positive_int, default=3)
     p.add_argument("--precision", default="float32", choices=MATMUL_PRECISIONS,
                    help="matmul precision of the sweep (the library's default: float32)")
     p.add_argument("--variant-precisions", nargs="*", default=["tensorfloat32", "bfloat16"], choices=MATMUL_PRECISIONS,
                    help="extra fused ONAIL rows at the largest seed count, one per matmul precision")
     p.add_argument("--variant-dtypes", nargs="*", default=["bfloat16"], choices=COMPUTE_DTYPES,
                    help="extra fused ONAIL rows at the largest seed count, one per network compute dtype")
-    p.add_argument("--variant-unrolls", type=int, nargs="*", default=[2, 4],
+    p.add_argument("--variant-unrolls", type=positive_int, nargs="*", default=[2, 4],
                    help="extra fused ONAIL rows at the largest seed count, one per scan unroll")
     p.add_argument("--variant-no-tables", action="store_true",
                    help="an extra fused ONAIL row at the largest seed count without the per-iteration pi~ tables")

@@ -22,6 +22,7 @@ import jax
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run as a script too
 import nail_jax as nj
 from benchmarks.timing import compile_seconds, median_seconds
+from experiments.argtypes import nonnegative_int, positive_int
 from experiments.common import device_kind
 from nail_jax import online
 from nail_jax.io import atomic_write_json
@@ -74,20 +75,20 @@ def main(argv=None):
     p.add_argument("--env", default="ant")
     p.add_argument("--backend", default="mjx")
     p.add_argument("--algorithms", nargs="+", default=["nail", "airl", "gail"])
-    p.add_argument("--num-envs", type=int, nargs="+", default=[128, 512, 2048])
-    p.add_argument("--seeds", type=int, nargs="+", default=[1, 4])
-    p.add_argument("--rollout-length", type=int, default=8)
-    p.add_argument("--policy-steps", type=int, default=128)
-    p.add_argument("--disc-steps", type=int, default=8)
-    p.add_argument("--batch-size", type=int, default=256)
-    p.add_argument("--buffer-size", type=int, default=200_000)
-    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
-    p.add_argument("--episode-length", type=int, default=1000)
+    p.add_argument("--num-envs", type=positive_int, nargs="+", default=[128, 512, 2048])
+    p.add_argument("--seeds", type=positive_int, nargs="+", default=[1, 4])
+    p.add_argument("--rollout-length", type=positive_int, default=8)
+    p.add_argument("--policy-steps", type=positive_int, default=128)
+    p.add_argument("--disc-steps", type=positive_int, default=8)
+    p.add_argument("--batch-size", type=positive_int, default=256)
+    p.add_argument("--buffer-size", type=positive_int, default=200_000)
+    p.add_argument("--hidden", type=positive_int, nargs="+", default=[256, 256])
+    p.add_argument("--episode-length", type=positive_int, default=1000)
     p.add_argument("--entropy-floor", type=float, default=None,
                    help="NAIL / AIRL: the entropy floor (the nail CLI's default is minus the action dimension)")
-    p.add_argument("--eval-episodes", type=int, default=0,
+    p.add_argument("--eval-episodes", type=nonnegative_int, default=0,
                    help="also time one evaluation point of this many episodes of each kind per seed (0: off)")
-    p.add_argument("--iterations", type=int, default=10, help="iterations per timed call")
+    p.add_argument("--iterations", type=positive_int, default=10, help="iterations per timed call")
     p.add_argument("--modes", nargs="+", choices=["full", "rollout"], default=["full", "rollout"],
                    help="full iterations, and/or rollout alone (one discriminator and one policy step); each "
                         "mode is a separate compile, so leave `rollout` out where device time is short")
@@ -97,8 +98,6 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.repeats < 1:
         p.error(f"--repeats must be 1 or more timed calls, got {args.repeats}")
-    if args.eval_episodes < 0:
-        p.error(f"--eval-episodes must be 0 (off) or a positive number of episodes, got {args.eval_episodes}")
     args.modes = list(dict.fromkeys(args.modes))  # `--modes full full` would compile and time one mode twice
     if args.tiny:
         args.env, args.num_envs, args.seeds, args.hidden, args.batch_size = "pointmass", [4], [2], [16], 32

@@ -24,6 +24,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from experiments.argtypes import positive_int  # noqa: E402 (no jax: --summarise runs without it)
 # --summarise runs where jax is not installed: the library is imported by `trace` alone.
 COMPUTE_DTYPES = ("float32", "bfloat16")
 MATMUL_PRECISIONS = ("default", "float32", "tensorfloat32", "bfloat16")
@@ -130,14 +131,14 @@ def main(argv=None):
     """Trace the fused program (default) or --summarise an existing trace; returns the record."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--algorithm", default="onail", choices=["onail", "valuedice", "bc"])
-    p.add_argument("--seeds", type=int, default=256)
-    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
-    p.add_argument("--batch-size", type=int, default=256)
-    p.add_argument("--obs-dim", type=int, default=27)
-    p.add_argument("--act-dim", type=int, default=8)
-    p.add_argument("--dataset-size", type=int, default=50_000)
-    p.add_argument("--critic-steps", type=int, default=10, help="ONAIL N_Q of the traced iteration")
-    p.add_argument("--actor-steps", type=int, default=100, help="ONAIL N_pi of the traced iteration")
+    p.add_argument("--seeds", type=positive_int, default=256)
+    p.add_argument("--hidden", type=positive_int, nargs="+", default=[256, 256])
+    p.add_argument("--batch-size", type=positive_int, default=256)
+    p.add_argument("--obs-dim", type=positive_int, default=27)
+    p.add_argument("--act-dim", type=positive_int, default=8)
+    p.add_argument("--dataset-size", type=positive_int, default=50_000)
+    p.add_argument("--critic-steps", type=positive_int, default=10, help="ONAIL N_Q of the traced iteration")
+    p.add_argument("--actor-steps", type=positive_int, default=100, help="ONAIL N_pi of the traced iteration")
     p.add_argument("--precision", default="float32", choices=MATMUL_PRECISIONS)
     p.add_argument("--compute-dtype", default="float32", choices=COMPUTE_DTYPES)
     p.add_argument("--out", default="benchmarks/results/profile", help="trace folder")

@@ -24,6 +24,7 @@ import jax
 import numpy as np
 
 import nail_jax as nj
+from experiments.argtypes import nonnegative_int, positive_int
 from nail_jax import io as nio
 from nail_jax.errors import NailError
 from nail_jax.stats import mean_ci95, normalized_score
@@ -33,27 +34,6 @@ PAPER = {
     "valuedice": dict(iterations=200_000, eval_every=2_000),  # 6 steps each: 1.2M steps, eval every 12k
     "bc": dict(iterations=200, eval_every=10),  # validation blocks of 500 steps: up to 100k steps
 }
-
-
-def _int_at_least(minimum: int, what: str) -> Callable[[str], int]:
-    """An argparse type: the integer written in a flag's text if it is >= `minimum`, else argparse's one-line
-    error (which names the flag) with the fix."""
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            value = None
-        if value is None or value < minimum:
-            raise argparse.ArgumentTypeError(f"expected {what}, found {text!r}. Fix: pass {minimum} or more")
-        return value
-
-    return parse
-
-
-# argparse types: refuse bad values when the flags are parsed, before anything is loaded or traced (a flag
-# that defaults to None stays None: the default is not parsed).
-positive_int = _int_at_least(1, "a positive integer")  # counts: 0, negatives and non-integers are refused
-nonnegative_int = _int_at_least(0, "a non-negative integer")  # seeds: numpy's generators refuse negative ones
 
 
 def add_shared_arguments(p: argparse.ArgumentParser) -> None:

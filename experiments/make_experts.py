@@ -22,13 +22,16 @@ from typing import Callable, NamedTuple
 
 import jax
 
-from experiments.common import device_kind, nonnegative_int, positive_int
+from experiments.argtypes import nonnegative_int, positive_int
+from experiments.common import device_kind
 from nail_jax import data, envs, experts
+from nail_jax.errors import NailError
 
 
 def main(argv=None) -> int:
     """Train an expert (--trainer), or load one (--from-params), and roll out its demonstrations to .npz."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="python -m experiments.make_experts", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="pointmass", help="environment name (only 'pointmass' has a built-in expert)")
     p.add_argument("--num-trajectories", type=positive_int, default=50, help="number of demonstrations (default 50)")
     p.add_argument("--episode-length", type=positive_int, default=None,
@@ -54,6 +57,14 @@ def main(argv=None) -> int:
     p.add_argument("--resume", action="store_true", help="continue SAC training from --output-dir's checkpoint")
     p.add_argument("--from-params", default=None, help="roll out this saved expert policy (.msgpack) instead")
     args = p.parse_args(argv)
+    try:
+        return _make(p, args, argv)
+    except NailError as e:  # a bad environment, backend, expert file or resume: one line, as the other CLIs
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def _make(p: argparse.ArgumentParser, args, argv) -> int:
     command = "python -m experiments.make_experts " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
     env = envs.make_env(args.env, args.backend)
     T = args.episode_length or envs.default_episode_length(args.env)

@@ -10,7 +10,8 @@ import jax
 import numpy as np
 
 import nail_jax as nj
-from experiments.common import Experiment, add_shared_arguments, load_dataset, nonnegative_int, positive_int
+from experiments.argtypes import nonnegative_int, positive_int
+from experiments.common import Experiment, add_shared_arguments, load_dataset
 from nail_jax import online
 from nail_jax.rl.sac import SACConfig
 from nail_jax.stats import mean_ci95, normalized_score

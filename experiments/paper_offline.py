@@ -40,7 +40,7 @@ import time
 
 
 import nail_jax as nj
-from experiments.common import nonnegative_int, positive_int
+from experiments.argtypes import nonnegative_int, positive_int
 from experiments.plot import read_metrics
 from nail_jax import io as nio
 

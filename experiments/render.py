@@ -21,7 +21,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import nail_jax as nj  # noqa: E402
-from experiments.common import nonnegative_int, positive_int  # noqa: E402
+from experiments.argtypes import nonnegative_int, positive_int  # noqa: E402
 from nail_jax.errors import NailError, describe  # noqa: E402
 
 

@@ -131,16 +131,20 @@ def test_online_cli_refuses_counts_below_one_when_parsing(tmp_path, capsys, flag
 
 @pytest.mark.parametrize("module, flag", [("onail", "--seed=-1"), ("onail", "--hidden=0"), ("bc", "--bc-patience=0"),
                                           ("nail", "--disc-steps=0"), ("nail", "--warmup-steps=-1"),
-                                          ("paper_offline", "--seed=-1"), ("make_experts", "--seed=-2")])
+                                          ("paper_offline", "--seed=-1"), ("make_experts", "--seed=-2"),
+                                          ("offline_throughput", "--seeds=0"), ("profile_offline", "--seeds=0")])
 def test_cli_refuses_bad_seeds_and_counts_when_parsing(tmp_path, capsys, module, flag):
-    """Every CLI's seed (numpy refuses negative ones deep inside the loader) and count flags are checked by
-    argparse: a one-line error naming the flag, status 2, nothing written."""
+    """Every CLI's and benchmark's seed (numpy refuses negative ones deep inside the loader) and count flags are
+    checked by argparse: a one-line error naming the flag, status 2, nothing written."""
+    from benchmarks import offline_throughput, profile_offline
     from experiments import common, make_experts, online_common, paper_offline
 
     name, value = flag.split("=")
     parse = {"onail": common.build_parser("onail", "").parse_args, "bc": common.build_parser("bc", "").parse_args,
              "nail": online_common.build_parser("nail", "").parse_args, "make_experts": make_experts.main,
-             "paper_offline": lambda argv: paper_offline.main(["--out", str(tmp_path / "out")] + argv[1:])}[module]
+             "paper_offline": lambda argv: paper_offline.main(["--out", str(tmp_path / "out")] + argv[1:]),
+             "offline_throughput": lambda argv: offline_throughput.main(argv[1:] + ["--out", str(tmp_path / "out")]),
+             "profile_offline": lambda argv: profile_offline.main(argv[1:] + ["--out", str(tmp_path / "out")])}[module]
     with pytest.raises(SystemExit) as e:
         parse(["--env=pointmass", flag])
     assert e.value.code == 2

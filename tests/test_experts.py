@@ -39,3 +39,11 @@ def test_training_record_splits_a_resumed_log_by_device():
         {"device": "H100", "chunks": 2, "env_steps": 10, "wall_s": 50.0},
         {"device": "CPU", "chunks": 2, "env_steps": 10, "wall_s": 1850.0},
         {"device": "H100", "chunks": 1, "env_steps": 5, "wall_s": 10.0}]
+
+
+def test_make_experts_errors_are_one_line(tmp_path, capsys):
+    """Bad input to the expert CLI gives the other CLIs' one-line `error:` and status 2, not a traceback."""
+    assert main(["--env=antt"]) == 2
+    assert "error: env: expected one of" in capsys.readouterr().err
+    assert main(["--env=hopper", f"--from-params={tmp_path / 'none.msgpack'}"]) == 2
+    assert "error: policy: expected" in capsys.readouterr().err
