@@ -201,8 +201,7 @@ def test_negative_seeds_are_refused_by_name():
         nj.data.split_by_trajectory(ds, 0.2, -3)
     with pytest.raises(ConfigError, match="split_seed: expected a non-negative integer, found -1"):
         nj.make_train(nj.TrainConfig(algorithm="bc", split_seed=-1), ds, nj.envs.make_env("pointmass"))
-    assert nj.data.select_trajectories(ds, 2, 0).metadata["selected_episodes"] == \
-        nj.data.select_trajectories(ds, 2, 0).metadata["selected_episodes"]
+    assert len(nj.data.select_trajectories(ds, 2, 0).metadata["selected_episodes"]) == 2  # 0 is a seed
 
 
 def test_wrong_batch_shape_is_rejected():
