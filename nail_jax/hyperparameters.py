@@ -22,9 +22,13 @@ COUNTS = frozenset({
 })
 
 
+def _is_int_at_least(value, minimum: int) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= minimum  # True is no count
+
+
 def check_count(name: str, value, minimum: int = 1) -> None:
     """Raise a ConfigError unless `value` is an integer >= `minimum` (1: a positive count; 0: may be off)."""
-    if not (isinstance(value, int) and not isinstance(value, bool) and value >= minimum):
+    if not _is_int_at_least(value, minimum):
         if minimum == 1:
             raise ConfigError(describe(name, "a positive integer", value, f"pass {name} >= 1"))
         raise ConfigError(describe(name, f"an integer >= {minimum}", value, f"pass {minimum} or more"))
@@ -33,7 +37,7 @@ def check_count(name: str, value, minimum: int = 1) -> None:
 def check_seed(name: str, value) -> None:
     """Raise a ConfigError unless `value` is an integer >= 0: numpy's generators, which draw the demos and the
     train/validation split, refuse negative seeds."""
-    if not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):
+    if not _is_int_at_least(value, 0):
         raise ConfigError(describe(name, "a non-negative integer", value, "pass 0 or more"))
 
 
