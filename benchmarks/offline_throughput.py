@@ -27,6 +27,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run as a script too
 import nail_jax as nj
+from benchmarks.problem import add_problem_flags, shrink_to_tiny
 from benchmarks.timing import compile_seconds
 from experiments.argtypes import nonnegative_int, positive_int
 from experiments.common import cpu_name, device_kind
@@ -142,13 +143,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--algorithms", nargs="+", default=["onail", "valuedice", "bc"])
     p.add_argument("--seeds", type=positive_int, nargs="+", default=[1, 8, 64, 256])
-    p.add_argument("--hidden", type=positive_int, nargs="+", default=[256, 256])
-    p.add_argument("--batch-size", type=positive_int, default=256)
-    p.add_argument("--obs-dim", type=positive_int, default=27)
-    p.add_argument("--act-dim", type=positive_int, default=8)
-    p.add_argument("--dataset-size", type=positive_int, default=50_000)
-    p.add_argument("--critic-steps", type=positive_int, default=100, help="ONAIL N_Q of the timed iteration")
-    p.add_argument("--actor-steps", type=positive_int, default=1000, help="ONAIL N_pi of the timed iteration")
+    add_problem_flags(p, critic_steps=100, actor_steps=1000, role="timed")
     p.add_argument("--fused-steps", type=positive_int, default=2200,
                    help="approximate gradient steps per timed fused call")
     p.add_argument("--loop-steps", type=positive_int, default=50, help="steps per seed timed in the Python loop")
@@ -173,8 +168,8 @@ def main(argv=None):
     p.add_argument("--tiny", action="store_true", help="a seconds-long smoke run")
     args = p.parse_args(argv)
     if args.tiny:
-        args.seeds, args.hidden, args.batch_size, args.dataset_size = [1, 2], [16, 16], 16, 500
-        args.critic_steps, args.actor_steps, args.fused_steps, args.loop_steps = 2, 4, 12, 3
+        shrink_to_tiny(args)
+        args.seeds, args.fused_steps, args.loop_steps = [1, 2], 12, 3
         args.loop_max_seeds, args.sequential_max_seeds, args.repeats = 2, 2, 1
         args.variant_precisions, args.variant_unrolls = args.variant_precisions[:1], args.variant_unrolls[:1]
         args.variant_dtypes = args.variant_dtypes[:1]

@@ -24,7 +24,9 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from experiments.argtypes import positive_int  # noqa: E402 (no jax: --summarise runs without it)
+# no jax in these two: --summarise runs without it
+from benchmarks.problem import add_problem_flags, shrink_to_tiny  # noqa: E402
+from experiments.argtypes import positive_int  # noqa: E402
 # --summarise runs where jax is not installed: the library is imported by `trace` alone.
 COMPUTE_DTYPES = ("float32", "bfloat16")
 MATMUL_PRECISIONS = ("default", "float32", "tensorfloat32", "bfloat16")
@@ -132,13 +134,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--algorithm", default="onail", choices=["onail", "valuedice", "bc"])
     p.add_argument("--seeds", type=positive_int, default=256)
-    p.add_argument("--hidden", type=positive_int, nargs="+", default=[256, 256])
-    p.add_argument("--batch-size", type=positive_int, default=256)
-    p.add_argument("--obs-dim", type=positive_int, default=27)
-    p.add_argument("--act-dim", type=positive_int, default=8)
-    p.add_argument("--dataset-size", type=positive_int, default=50_000)
-    p.add_argument("--critic-steps", type=positive_int, default=10, help="ONAIL N_Q of the traced iteration")
-    p.add_argument("--actor-steps", type=positive_int, default=100, help="ONAIL N_pi of the traced iteration")
+    add_problem_flags(p, critic_steps=10, actor_steps=100, role="traced")
     p.add_argument("--precision", default="float32", choices=MATMUL_PRECISIONS)
     p.add_argument("--compute-dtype", default="float32", choices=COMPUTE_DTYPES)
     p.add_argument("--out", default="benchmarks/results/profile", help="trace folder")
@@ -154,8 +150,8 @@ def main(argv=None):
             _write_json(args.json, out)
         return out
     if args.tiny:
-        args.seeds, args.hidden, args.batch_size, args.dataset_size = 2, [16, 16], 16, 500
-        args.critic_steps, args.actor_steps = 2, 4
+        shrink_to_tiny(args)
+        args.seeds = 2
     t = time.perf_counter()
     rec = trace(args)
     print(f"trace written under {args.out} in {time.perf_counter() - t:.1f} s")

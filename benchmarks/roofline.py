@@ -23,6 +23,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run as a script too
 import nail_jax as nj
+from benchmarks.problem import add_problem_flags, shrink_to_tiny
 from benchmarks.timing import median_seconds
 from experiments.argtypes import positive_int
 from experiments.common import device_kind
@@ -110,23 +111,16 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--throughput", default="benchmarks/results/offline_throughput.json",
                    help="offline_throughput.py's JSON (same device), for the achieved fraction")
-    p.add_argument("--obs-dim", type=positive_int, default=27)
-    p.add_argument("--act-dim", type=positive_int, default=8)
-    p.add_argument("--hidden", type=positive_int, nargs="+", default=[256, 256])
-    p.add_argument("--batch-size", type=positive_int, default=256)
-    p.add_argument("--critic-steps", type=positive_int, default=100,
-                   help="N_Q of the timed iteration (weights the mix)")
-    p.add_argument("--actor-steps", type=positive_int, default=1000, help="N_pi of the timed iteration")
-    p.add_argument("--dataset-size", type=positive_int, default=50_000,
-                   help="offline_throughput.py's transitions (= its initial states): the pi~ tables' rows / 3")
+    # the problem offline_throughput.py timed; its N_Q and N_pi weigh the FLOP mix
+    add_problem_flags(p, critic_steps=100, actor_steps=1000, role="timed")
     p.add_argument("--matmul-size", type=positive_int, default=8192)
     p.add_argument("--seeds", type=positive_int, default=256)
     p.add_argument("--out", default="benchmarks/results/roofline.json")
     p.add_argument("--tiny", action="store_true", help="a seconds-long smoke run")
     args = p.parse_args(argv)
     if args.tiny:
-        args.matmul_size, args.seeds, args.hidden, args.batch_size = 256, 2, [16, 16], 16
-        args.dataset_size = 500  # offline_throughput.py --tiny's
+        shrink_to_tiny(args)  # offline_throughput.py --tiny's problem
+        args.matmul_size, args.seeds = 256, 2
 
     dev_name = device_kind()
     fl = analytic_flops(args.obs_dim, args.act_dim, args.hidden, args.batch_size)
