@@ -191,10 +191,17 @@ def test_bc_warm_start_starts_near_the_expert(pointmass):
     ("warmup_steps", -1, "warmup_steps: expected an integer >= 0"),
     ("disc_hidden", (64, 0), "disc_hidden: expected a tuple of positive layer widths"),
     ("eval_every", 7, "eval_every: expected a divisor of iterations=40"),
+    # NaN and inf are refused too: they used to run to a NaN return without a word
+    ("disc_lr", float("inf"), "disc_lr: expected a positive learning rate, found inf"),
+    ("sac.critic_lr", float("nan"), "critic_lr: expected a positive learning rate, found nan"),
+    ("entropy_floor", float("nan"), "entropy_floor: expected a finite number, found nan"),
+    ("sac.reward_scale", float("-inf"), "reward_scale: expected a finite number, found -inf"),
+    ("sac.fixed_alpha", -1.0, "fixed_alpha: expected None or a non-negative temperature"),
 ])
 def test_online_config_errors_name_the_field_before_tracing(pointmass, field, value, pattern):
     """Every OnlineConfig field and its SACConfig's are range-checked by name (nail_jax.hyperparameters),
-    including those that used to be taken silently (a zero buffer, a negative penalty, a discount of 1.5)."""
+    including those that used to be taken silently (a zero buffer, a negative penalty, a discount of 1.5,
+    an infinite learning rate, a NaN entropy floor)."""
     env, demos = pointmass
     cfg = tiny_config("nail")
     if field.startswith("sac."):

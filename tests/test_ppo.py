@@ -5,9 +5,11 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
-from nail_jax import data
-from nail_jax.rl.ppo import ObsStats, gae, update_obs_stats
+from nail_jax import data, hyperparameters
+from nail_jax.errors import ConfigError
+from nail_jax.rl.ppo import ObsStats, PPOConfig, gae, update_obs_stats
 from tests.helpers import run_module_long
 
 
@@ -82,3 +84,17 @@ def test_resumed_ppo_state_owns_its_buffers():
     restored = tr.restore(jax.device_get(tr.saved(tr.init(key))), key)  # as from a checkpoint file: host arrays
     ptrs = [x.unsafe_buffer_pointer() for x in jax.tree.leaves(restored) if isinstance(x, jax.Array)]
     assert len(ptrs) > 20 and len(set(ptrs)) == len(ptrs)
+
+
+@pytest.mark.parametrize("field, value, pattern", [
+    ("gae_lambda", 1.5, r"gae_lambda: expected a GAE lambda in \[0, 1\], found 1.5"),
+    ("clip_eps", 0.0, "clip_eps: expected a positive clipping range, found 0.0"),
+    ("entropy_cost", float("nan"), "entropy_cost: expected a non-negative weight, found nan"),
+    ("max_grad_norm", float("inf"), "max_grad_norm: expected a positive gradient norm, found inf"),
+    ("reward_scale", float("nan"), "reward_scale: expected a finite number, found nan"),
+])
+def test_ppo_config_errors_name_the_field(field, value, pattern):
+    """PPOConfig's real-valued fields are range-checked by name before anything is built; NaN and inf too."""
+    with pytest.raises(ConfigError, match=pattern):
+        hyperparameters.check(PPOConfig(**{field: value}))
+    hyperparameters.check(PPOConfig())  # the defaults pass
