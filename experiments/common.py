@@ -305,6 +305,29 @@ def member_names(datasets) -> list[str]:
     return [f"{d.num_trajectories}demos" for d in datasets]
 
 
+def diverged_seeds(metrics, step: str, what: str = "seeds") -> dict:
+    """{seed: the step at which it diverged} of a finished run's metrics ([seeds, points] `diverged_at`, -1
+    while healthy), for summary.json; warns on stderr when it is not empty. `step` names the unit."""
+    out = {str(i): int(d) for i, d in enumerate(np.asarray(metrics.diverged_at)[:, -1]) if d >= 0}
+    if out:
+        print(f"warning: {what} diverged and were frozen at their last finite state (seed: {step}): {out}. "
+              f"Fix: lower the learning rates, or add a gradient penalty", file=sys.stderr)
+    return out
+
+
+def divergence_warning(before, after, evaluation: int) -> str | None:
+    """The warning for the seeds that diverged between two evaluation points' metrics (`diverged_at`, [seeds],
+    -1 while healthy), or None if none did."""
+    now = np.asarray(after.diverged_at) >= 0
+    newly = np.flatnonzero(now & (np.asarray(before.diverged_at) < 0))
+    if not newly.size:
+        return None
+    rest = ("every seed has now diverged, so the rest of the run changes nothing: stop it and lower the learning "
+            "rates" if now.all() else "the others go on")
+    return (f"warning: seed(s) {newly.tolist()} diverged (non-finite loss or parameters) before evaluation "
+            f"{evaluation} and were frozen at their last finite state; {rest}")
+
+
 def setup_offline(algorithm: str, args) -> Experiment:
     """The `Experiment` of an offline CLI run: dataset, evaluation env, config, the chunked program and
     its summary fields (BC return, gradient steps, seed-updates/s, diverged seeds).
@@ -318,10 +341,7 @@ def setup_offline(algorithm: str, args) -> Experiment:
         out = {"bc_return_mean": None if bc_returns is None else mean_ci95(bc_returns)[0],
                "gradient_steps": int(metrics.gradient_steps[:, -1].max()),
                "seed_updates_per_s": float(metrics.gradient_steps[:, -1].sum() / wall_s),
-               "diverged_seeds": {str(i): int(d) for i, d in enumerate(metrics.diverged_at[:, -1]) if d >= 0}}
-        if out["diverged_seeds"]:
-            print(f"warning: seeds diverged and were frozen at their last finite state (seed: gradient step): "
-                  f"{out['diverged_seeds']}", file=sys.stderr)
+               "diverged_seeds": diverged_seeds(metrics, "gradient step")}
         return out
 
     return Experiment(program, ds, env_name, dataclasses.asdict(config), nj.offline.train.EvalMetrics,
@@ -492,6 +512,9 @@ def drive(algorithm: str, args, argv, setup) -> int:
                 carry, m = chunk_c(carry, data)
                 m = sh.to_host(m)  # the only host transfer: one small record per evaluation
                 history.append(m)
+                warning = divergence_warning(history[-2], m, i + 1)
+                if is_main and warning:  # said at once: a long GPU run need not be read to its end to see it
+                    bar.write(warning, file=sys.stderr)
                 if deferred:
                     snapshots.append((sh.to_host(snap_params(carry)), k_eval))
                     write_snapshot(i + 1, snapshots[-1])  # before the checkpoint that counts it

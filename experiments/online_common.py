@@ -11,7 +11,7 @@ import numpy as np
 
 import nail_jax as nj
 from experiments.argtypes import nonnegative_int, positive_int
-from experiments.common import Experiment, add_shared_arguments, load_dataset
+from experiments.common import Experiment, add_shared_arguments, diverged_seeds, load_dataset
 from nail_jax import online
 from nail_jax.rl.sac import SACConfig
 from nail_jax.stats import mean_ci95, normalized_score
@@ -123,7 +123,8 @@ def setup(algorithm: str, args) -> Experiment:
                 "env_steps_per_s": float(last("env_steps").sum() / wall_s),
                 "gradient_updates_per_s": float(last("gradient_steps").sum() / wall_s),
                 "final_reward_std": float(np.nanmean(last("reward_std"))),
-                "final_disc_accuracy": float(np.nanmean(last("disc_accuracy")))}
+                "final_disc_accuracy": float(np.nanmean(last("disc_accuracy"))),
+                "diverged_seeds": diverged_seeds(metrics, "env step")}
 
     finish = None
     if args.transfer:
@@ -143,7 +144,8 @@ def setup(algorithm: str, args) -> Experiment:
             curve = [[float(x) for x in row] for row in np.asarray(m.stochastic_return)]
             print(f"reward transfer: fresh policy on the frozen learned reward reached {mean_ci95(final)[0]:.2f} "
                   f"(normalised {mean_ci95(norm)[0]:.3f}); run {run_s:.1f} s + compile {compile_s:.1f} s")
-            return {"transfer": {"per_seed_final_return": final.tolist(), "final_return_mean": mean_ci95(final)[0],
+            return {"transfer": {"diverged_seeds": diverged_seeds(m, "env step", "reward-transfer seeds"),
+                                 "per_seed_final_return": final.tolist(), "final_return_mean": mean_ci95(final)[0],
                                  "final_return_ci95": mean_ci95(final)[1], "normalized_score": mean_ci95(norm)[0],
                                  "normalized_score_ci95": mean_ci95(norm)[1], "returns_per_eval": curve,
                                  "env_steps": np.asarray(m.env_steps)[0].tolist(),

@@ -33,6 +33,10 @@ class LineProgress:
         """The fields that the next line shows after the count and time."""
         self._postfix = fields
 
+    def write(self, text: str, file=None):
+        """Prints a line of its own (tqdm's `write`, which keeps a live bar intact)."""
+        print(text, file=self.stream if file is None else file, flush=True)
+
     def update(self, n: int = 1):
         """Counts `n` more evaluations done and prints their line."""
         self.n += n

@@ -365,3 +365,24 @@ def test_device_strings_of_benchmarks_and_summaries_agree_on_a_gpu(monkeypatch):
     gpu = types.SimpleNamespace(platform="gpu", device_kind="NVIDIA H100 80GB HBM3")
     monkeypatch.setattr(jax, "devices", lambda *a: [gpu])
     assert device_kind() == "NVIDIA H100 80GB HBM3" and device_name() == "GPU NVIDIA H100 80GB HBM3"
+
+
+def test_divergence_is_reported_when_it_happens_and_in_the_summary(capsys):
+    """The CLIs' divergence reports: a warning once per newly diverged seed while the run goes on (saying when
+    every seed is lost), and summary.json's {seed: step} map with a warning at the end."""
+    from collections import namedtuple
+
+    from experiments.common import divergence_warning, diverged_seeds
+
+    M = namedtuple("M", "diverged_at")
+    healthy, one, both = M(np.array([-1, -1])), M(np.array([-1, 640])), M(np.array([320, 640]))
+    assert divergence_warning(healthy, healthy, 1) is None and divergence_warning(one, one, 2) is None
+    assert divergence_warning(healthy, one, 3).startswith("warning: seed(s) [1] diverged")
+    assert "before evaluation 3" in divergence_warning(healthy, one, 3)
+    assert divergence_warning(healthy, one, 3).endswith("the others go on")
+    assert "seed(s) [0]" in divergence_warning(one, both, 4) and "every seed has now diverged" in \
+        divergence_warning(one, both, 4)
+    history = M(np.array([[-1, -1, -1], [-1, -1, 640]]))  # [seeds, evaluation points]
+    assert diverged_seeds(history, "env step") == {"1": 640}
+    assert "(seed: env step): {'1': 640}. Fix: lower the learning rates" in capsys.readouterr().err
+    assert diverged_seeds(M(np.full((2, 3), -1)), "gradient step") == {} and not capsys.readouterr().err

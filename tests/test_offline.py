@@ -358,7 +358,7 @@ def test_planted_diverging_seed_is_frozen_and_others_continue(pointmass):
     # the frozen seed kept its last finite state: its planted starting parameters
     assert _leaves_equal(jax.tree.map(lambda x: x[1], c_bad.state.policy_params),
                          jax.tree.map(lambda x: x[1], planted.state.policy_params))
-    assert nj.offline.train.all_finite(c_bad.state.policy_params)
+    assert nj.divergence.all_finite(c_bad.state.policy_params)
     # the healthy seeds are unaffected
     for i in (0, 2):
         assert _leaves_equal(jax.tree.map(lambda x: x[i], c_bad.state.policy_params),

@@ -112,6 +112,38 @@ def test_vmapped_seeds_equal_seeds_run_alone(pointmass):
     np.testing.assert_allclose(m1.stochastic_return, m.stochastic_return[1], rtol=1e-4, atol=1e-3)
 
 
+def test_planted_diverging_seed_is_frozen_and_others_continue(pointmass):
+    """The divergence guard (nail_jax.divergence) online: a seed whose update turns non-finite keeps its last
+    finite parameters and optimiser states, records the env step, and goes on collecting; the others are
+    untouched."""
+    env, demos = pointmass
+    program = online.make_program(tiny_config("nail", iterations=2, eval_every=1, policy_steps=10), env, demos)
+    init = jax.jit(jax.vmap(program.init, in_axes=(0, None)))
+    chunk = jax.jit(jax.vmap(program.chunk, in_axes=(0, None)))
+    carry, m0 = init(jax.random.split(jax.random.key(0), 3), program.data)
+    # Plant: seed 1's critics are scaled so that their outputs overflow float32 (finite params, inf Q loss).
+    scale = jnp.array([1.0, 1e19, 1.0])
+    planted_q = jax.tree.map(lambda x: x * scale.reshape((3,) + (1,) * (x.ndim - 1)), carry.sac.q_params)
+    planted = carry._replace(sac=carry.sac.replace(q_params=planted_q))
+    c_ref, c_bad = carry, planted
+    for _ in range(program.num_chunks):
+        c_ref, m_ref = chunk(c_ref, program.data)
+        c_bad, m_bad = chunk(c_bad, program.data)
+    np.testing.assert_array_equal(m0.diverged_at, [-1, -1, -1])
+    np.testing.assert_array_equal(m_bad.diverged_at, [-1, int(m0.env_steps[1]), -1])  # at its first iteration
+    np.testing.assert_array_equal(m_ref.diverged_at, [-1, -1, -1])
+    seed = lambda t, i: jax.tree.map(lambda x: x[i], t)
+    learned = lambda c: (c.sac.policy_params, c.sac.q_params, c.sac.log_alpha, c.disc_params, c.pi_tilde_params)
+    # the frozen seed kept its planted starting state and still collected (its env steps went on)
+    for a, b in zip(jax.tree.leaves(seed(learned(c_bad), 1)), jax.tree.leaves(seed(learned(planted), 1))):
+        np.testing.assert_array_equal(a, b)
+    assert int(c_bad.sac.env_steps[1]) == int(c_ref.sac.env_steps[1]) > int(m0.env_steps[1])
+    assert np.all(np.isfinite(np.asarray(m_bad.stochastic_return)))  # its policy stays usable
+    for i in (0, 2):  # the healthy seeds are unaffected
+        for a, b in zip(jax.tree.leaves(seed(learned(c_bad), i)), jax.tree.leaves(seed(learned(c_ref), i))):
+            np.testing.assert_array_equal(a, b)
+
+
 def test_deferred_evaluation_gives_the_in_loop_returns(pointmass):
     """With AIRL's disentangled reward f(s) + gamma h(s') - h(s), so that this variant's run is checked too."""
     env, demos = pointmass

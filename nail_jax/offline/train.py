@@ -17,6 +17,7 @@ from nail_jax import data as data_lib
 from nail_jax import envs as envs_lib
 from nail_jax import hyperparameters
 from nail_jax.deferred import run_chunks
+from nail_jax.divergence import all_finite, guard
 from nail_jax.errors import ConfigError, describe
 from nail_jax.precision import network_dtype, with_matmul_precision
 from nail_jax.offline import bc
@@ -106,21 +107,6 @@ class Carry(NamedTuple):
     key: Array
     bc_steps: Array
     diverged_at: Array  # -1 while the seed is healthy
-
-
-def all_finite(tree) -> Array:
-    """True iff every floating-point leaf of `tree` is finite."""
-    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
-    return jnp.all(jnp.stack(leaves)) if leaves else jnp.ones((), bool)
-
-
-def guard(old, new, diverged_at: Array, step: Array, ok: Array):
-    """Divergence guard of one seed: keep `new` if `ok` (its losses and parameters are finite) and the seed
-    is healthy, else freeze the seed at `old`, its last finite state, and record `step`, the first step of
-    the failed update."""
-    keep_old = (diverged_at >= 0) | ~ok
-    state = jax.tree.map(lambda n, o: jnp.where(keep_old, o, n), new, old)
-    return state, jnp.where((diverged_at < 0) & ~ok, step, diverged_at)
 
 
 class TrainProgram(NamedTuple):

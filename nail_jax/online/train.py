@@ -26,6 +26,7 @@ from nail_jax import envs as envs_lib
 from nail_jax import hyperparameters
 from nail_jax import networks
 from nail_jax.deferred import run_chunks
+from nail_jax.divergence import all_finite, guard
 from nail_jax.errors import ConfigError, describe
 from nail_jax.offline import bc as bc_lib
 from nail_jax.online import observations as obs_lib
@@ -96,19 +97,38 @@ class ExpertData(NamedTuple):
 
 class OnlineCarry(NamedTuple):
     """The scanned state of online `train`: SAC's state (policy, critics, replay buffer, environments),
-    the discriminator's parameters and optimiser state, the frozen snapshot pi~, and the PRNG key.
+    the discriminator's parameters and optimiser state, the frozen snapshot pi~, the PRNG key, and the env
+    step at which the seed diverged and its learned state was frozen (-1 while healthy).
     """
     sac: sac_lib.SACState
     disc_params: Any
     disc_opt: Any
     pi_tilde_params: Any
     key: Array
+    diverged_at: Array  # -1 while the seed is healthy
+
+
+# What the divergence guard freezes: every learned parameter and its optimiser state. The replay buffer, the
+# environments and the key go on, so a frozen seed keeps collecting with its last finite policy.
+_LEARNED_SAC_FIELDS = ("policy_params", "policy_opt", "q_params", "q_opt", "target_q_params", "log_alpha",
+                       "alpha_opt")
+
+
+def _learned(c: OnlineCarry):
+    return {f: getattr(c.sac, f) for f in _LEARNED_SAC_FIELDS}, c.disc_params, c.disc_opt, c.pi_tilde_params
+
+
+def _with_learned(c: OnlineCarry, learned) -> OnlineCarry:
+    sac_fields, disc_params, disc_opt, pi_tilde = learned
+    return c._replace(sac=c.sac.replace(**sac_fields), disc_params=disc_params, disc_opt=disc_opt,
+                      pi_tilde_params=pi_tilde)
 
 
 class OnlineMetrics(NamedTuple):
     """Per evaluation point, each [P] (or [seeds, P] under vmap): env and policy-gradient steps, returns,
     the discriminator objective before and after each iteration's steps, its accuracy, the learned
-    reward on expert and agent transitions and its spread, SAC's Q loss, alpha and entropy.
+    reward on expert and agent transitions and its spread, SAC's Q loss, alpha and entropy, and the env
+    step at which the seed diverged and was frozen (-1: healthy).
     """
     env_steps: Array
     gradient_steps: Array  # policy (SAC) gradient steps
@@ -123,6 +143,7 @@ class OnlineMetrics(NamedTuple):
     q_loss: Array
     alpha: Array
     entropy: Array
+    diverged_at: Array  # env step at which this seed diverged (and was frozen), -1 if it did not
 
 
 def check_config(config: OnlineConfig) -> None:
@@ -265,13 +286,18 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
         r_e = reward_of(disc_params, _sample(dd, k_re, B), pi_tilde)
         r_a = reward_of(disc_params, _sample(agent, k_ra, B), pi_tilde)
         stats = (before, after, acc, r_e.mean(), r_a.mean(), r_a.std(), sm["q_loss"], sm["alpha"], sm["entropy"])
-        return OnlineCarry(s, disc_params, disc_state, pi_tilde, k_next), stats
+        new = OnlineCarry(s, disc_params, disc_state, pi_tilde, k_next, carry.diverged_at)
+        # A non-finite loss or parameter freezes this seed's learning only; the other seeds go on.
+        ok = all_finite(_learned(new)) & jnp.isfinite(sm["q_loss"]) & jnp.isfinite(sm["pi_loss"])
+        learned, div = guard(_learned(carry), _learned(new), carry.diverged_at, carry.sac.env_steps, ok)
+        return _with_learned(new, learned)._replace(diverged_at=div), stats
 
     def metrics(carry: OnlineCarry, key, stats=None):
         r_s, r_d = (nan, nan) if config.deferred_eval else evaluate(carry.sac.policy_params, key)
         stats = (nan,) * 9 if stats is None else stats
         iterations_done = (carry.sac.env_steps - config.warmup_steps * sac_cfg.num_envs) // config.env_steps_per_iteration
-        return OnlineMetrics(carry.sac.env_steps, iterations_done * config.policy_steps, r_s, r_d, *stats)
+        return OnlineMetrics(carry.sac.env_steps, iterations_done * config.policy_steps, r_s, r_d, *stats,
+                             carry.diverged_at)
 
     def init(key, dd: ExpertData, frozen=None):
         k_sac, k_disc, k_eval, k_carry = jax.random.split(key, 4)
@@ -283,7 +309,8 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
             pi_tilde = s.policy_params
         else:
             disc_params, pi_tilde = frozen
-        carry = OnlineCarry(s, disc_params, disc_opt.init(disc_params), pi_tilde, k_carry)
+        carry = OnlineCarry(s, disc_params, disc_opt.init(disc_params), pi_tilde, k_carry,
+                            jnp.full((), -1, jnp.int32))
         return carry, metrics(carry, k_eval)
 
     def chunk(carry: OnlineCarry, dd: ExpertData):
