@@ -36,3 +36,24 @@ def run_module_long(module, args, **kwargs) -> subprocess.CompletedProcess:
     env = dict(os.environ, XLA_FLAGS=" ".join(flags + ["--xla_backend_optimization_level=2"]))
     return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, env=env, cwd=_ROOT,
                           **kwargs)
+
+
+def run_planted_divergence(program, plant, num_seeds=3):
+    """The divergence guard's test bench, offline and online alike: init `num_seeds` seeds of `program`
+    (vmapped), let `plant(carry, scale)` make seed 1 overflow float32 by scaling some weights by
+    `scale` ([seeds]: 1e19 for seed 1, 1 elsewhere), then run every chunk from the planted and from the
+    untouched carry. Returns (m0, planted carry, (reference carry, metrics), (planted run's carry, metrics))."""
+    init = jax.jit(jax.vmap(program.init, in_axes=(0, None)))
+    chunk = jax.jit(jax.vmap(program.chunk, in_axes=(0, None)))
+    carry, m0 = init(jax.random.split(jax.random.key(0), num_seeds), program.data)
+    planted = plant(carry, np.where(np.arange(num_seeds) == 1, 1e19, 1.0).astype(np.float32))
+    c_ref, c_bad = carry, planted
+    for _ in range(program.num_chunks):
+        c_ref, m_ref = chunk(c_ref, program.data)
+        c_bad, m_bad = chunk(c_bad, program.data)
+    return m0, planted, (c_ref, m_ref), (c_bad, m_bad)
+
+
+def scale_per_seed(tree, scale):
+    """Every leaf of `tree` ([seeds, ...]) times `scale` [seeds], broadcast over the trailing axes."""
+    return jax.tree.map(lambda x: x * scale.reshape((-1,) + (1,) * (x.ndim - 1)), tree)

@@ -8,7 +8,7 @@ import nail_jax as nj
 from nail_jax import ConfigError
 from nail_jax.offline import bc
 from nail_jax.offline.train import sample_batch
-from tests.helpers import synthetic_dataset
+from tests.helpers import run_planted_divergence, scale_per_seed, synthetic_dataset
 
 SMALL = dict(hidden=(16, 16), batch_size=8)
 
@@ -341,18 +341,9 @@ def test_make_train_rejects_bad_inputs(pointmass):
 def test_planted_diverging_seed_is_frozen_and_others_continue(pointmass):
     ds, env = pointmass
     program = nj.make_program(_tiny_config("onail", iterations=4, eval_every=2), ds, env)
-    init = jax.jit(jax.vmap(program.init, in_axes=(0, None)))
-    chunk = jax.jit(jax.vmap(program.chunk, in_axes=(0, None)))
-    keys = jax.random.split(jax.random.key(0), 3)
-    carry, m0 = init(keys, program.data)
     # Plant: seed 1's critic weights are scaled so that its activations overflow float32 (finite params, inf loss).
-    scale = jnp.array([1.0, 1e19, 1.0])
-    planted_critic = jax.tree.map(lambda x: x * scale.reshape((3,) + (1,) * (x.ndim - 1)), carry.state.critic_params)
-    planted = carry._replace(state=carry.state.replace(critic_params=planted_critic))
-    c_ref, c_bad = carry, planted
-    for _ in range(program.num_chunks):
-        c_ref, m_ref = chunk(c_ref, program.data)
-        c_bad, m_bad = chunk(c_bad, program.data)
+    m0, planted, (c_ref, m_ref), (c_bad, m_bad) = run_planted_divergence(program, lambda c, scale: c._replace(
+        state=c.state.replace(critic_params=scale_per_seed(c.state.critic_params, scale))))
     bc_steps = int(m0.gradient_steps[1])
     np.testing.assert_array_equal(m_bad.diverged_at, [-1, bc_steps, -1])  # frozen at its first update
     # the frozen seed kept its last finite state: its planted starting parameters

@@ -17,7 +17,7 @@ from nail_jax import online
 from nail_jax.online.observations import Observation
 from nail_jax.online.reward_models import Samples, make_reward_model
 from nail_jax.rl.sac import SACConfig
-from tests.helpers import jit_long_run
+from tests.helpers import jit_long_run, run_planted_divergence, scale_per_seed
 from tests.test_rl import CounterEnv
 
 TINY_SAC = SACConfig(num_envs=8, batch_size=128, buffer_size=20_000, hidden=(64, 64))
@@ -118,17 +118,9 @@ def test_planted_diverging_seed_is_frozen_and_others_continue(pointmass):
     untouched."""
     env, demos = pointmass
     program = online.make_program(tiny_config("nail", iterations=2, eval_every=1, policy_steps=10), env, demos)
-    init = jax.jit(jax.vmap(program.init, in_axes=(0, None)))
-    chunk = jax.jit(jax.vmap(program.chunk, in_axes=(0, None)))
-    carry, m0 = init(jax.random.split(jax.random.key(0), 3), program.data)
     # Plant: seed 1's critics are scaled so that their outputs overflow float32 (finite params, inf Q loss).
-    scale = jnp.array([1.0, 1e19, 1.0])
-    planted_q = jax.tree.map(lambda x: x * scale.reshape((3,) + (1,) * (x.ndim - 1)), carry.sac.q_params)
-    planted = carry._replace(sac=carry.sac.replace(q_params=planted_q))
-    c_ref, c_bad = carry, planted
-    for _ in range(program.num_chunks):
-        c_ref, m_ref = chunk(c_ref, program.data)
-        c_bad, m_bad = chunk(c_bad, program.data)
+    m0, planted, (c_ref, m_ref), (c_bad, m_bad) = run_planted_divergence(program, lambda c, scale: c._replace(
+        sac=c.sac.replace(q_params=scale_per_seed(c.sac.q_params, scale))))
     np.testing.assert_array_equal(m0.diverged_at, [-1, -1, -1])
     np.testing.assert_array_equal(m_bad.diverged_at, [-1, int(m0.env_steps[1]), -1])  # at its first iteration
     np.testing.assert_array_equal(m_ref.diverged_at, [-1, -1, -1])
