@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 import zipfile
 from importlib import resources
 from typing import Any, NamedTuple
@@ -23,6 +22,7 @@ import numpy as np
 
 from nail_jax.errors import DatasetError, describe
 from nail_jax.hyperparameters import check_seed
+from nail_jax.io import atomic_write
 
 ACTION_BOUND_TOLERANCE = 1e-5
 
@@ -295,20 +295,7 @@ def save(ds: Dataset, path: str) -> None:
     if last is not None:
         arrays["next_obs_final"] = arrays.pop("next_obs")[last]
     arrays["metadata"] = np.asarray(json.dumps(ds.metadata, sort_keys=True))
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, suffix=".npz.tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
 
 
 def bundled_path(env_name: str) -> str:

@@ -13,22 +13,28 @@ from flax import serialization
 from nail_jax.errors import NailError, describe
 
 
-def atomic_write_bytes(path: str, payload: bytes) -> None:
-    """Write to a temporary file in the same folder, then rename: readers never see a partial file."""
+def atomic_write(path: str, write: Callable[[Any], None]) -> None:
+    """Call `write(f)` on a binary file `f` in `path`'s folder, then rename it to `path`: readers never see a
+    partial file, and a write that fails or is killed leaves any earlier `path` as it was."""
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-")
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(payload)
+            write(f)
         umask = os.umask(0)
         os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the usual permissions
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
+
+
+def atomic_write_bytes(path: str, payload: bytes) -> None:
+    """Write `payload` to `path` atomically (`atomic_write`)."""
+    atomic_write(path, lambda f: f.write(payload))
 
 
 def atomic_write_text(path: str, text: str) -> None:

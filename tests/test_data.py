@@ -163,3 +163,27 @@ def test_bundled_pointmass_demos_are_sound():
     np.testing.assert_allclose(returns, m["trajectory_returns"], rtol=1e-4)
     assert m["expert_return_mean"] > m["random_return"] + 50
     assert "command" in m and m["env"] == "pointmass"
+
+
+def test_a_failed_write_leaves_the_earlier_file_and_no_temporary(tmp_path, monkeypatch):
+    """Outputs are written atomically (nail_jax.io.atomic_write, which data.save and every run output use): a
+    write that fails half-way leaves the earlier file intact and removes its temporary file."""
+    from nail_jax import io as nio
+
+    path = tmp_path / "demos.npz"
+    ds = synthetic_dataset(num_traj=2, T=5)
+    data.save(ds, str(path))
+    before = path.read_bytes()
+
+    def broken_savez(f, **arrays):
+        f.write(b"half an archive")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(data.np, "savez_compressed", broken_savez)
+    with pytest.raises(OSError, match="disk full"):
+        data.save(synthetic_dataset(num_traj=3, T=5), str(path))
+    assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["demos.npz"]
+    with pytest.raises(KeyboardInterrupt):  # a kill (Ctrl-C) mid-write too
+        nio.atomic_write(str(path), lambda f: (f.write(b"x"), (_ for _ in ()).throw(KeyboardInterrupt())))
+    assert path.read_bytes() == before and len(list(tmp_path.iterdir())) == 1
+    assert len(data.load(str(path))) == len(ds)
