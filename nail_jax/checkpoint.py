@@ -38,7 +38,9 @@ def load(path: str, template: Any) -> tuple[Any, dict]:
     leaves_t, treedef = jax.tree.flatten(template)
     if payload["num_leaves"] != len(leaves_t):
         raise NailError(f"checkpoint: expected {len(leaves_t)} arrays for this configuration, found "
-                        f"{payload['num_leaves']}. Fix: resume with the configuration that wrote it.")
+                        f"{payload['num_leaves']}: it was written by another configuration or another version of "
+                        f"nail_jax. Fix: resume with the flags and the nail_jax version that wrote it, or start "
+                        f"the run afresh with --overwrite.")
     leaves = []
     for i, t in enumerate(leaves_t):
         x = payload["leaves"][str(i)]

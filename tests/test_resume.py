@@ -115,6 +115,9 @@ def test_checkpoint_errors(tmp_path):
         checkpoint.load(str(tmp_path / "t.msgpack"), {"w": jnp.ones(3)})
     with pytest.raises(NailError, match="expected shape"):
         checkpoint.load(str(tmp_path / "c.msgpack"), {"w": jnp.ones(4)})
+    with pytest.raises(NailError, match="expected 2 arrays .* found 1: it was written by another configuration or "
+                                        "another version of nail_jax"):  # e.g. a carry that gained a field
+        checkpoint.load(str(tmp_path / "c.msgpack"), {"w": jnp.ones(3), "diverged_at": jnp.zeros(())})
     assert run("onail", "", ["--resume", str(tmp_path / "nowhere")]) == 2
 
 
