@@ -24,10 +24,9 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-# no jax in these two: --summarise runs without it
+# Neither has jax: --summarise runs where jax is not installed; the library is imported by `trace` alone.
 from benchmarks.problem import add_problem_flags, shrink_to_tiny  # noqa: E402
 from experiments.argtypes import positive_int  # noqa: E402
-# --summarise runs where jax is not installed: the library is imported by `trace` alone.
 COMPUTE_DTYPES = ("float32", "bfloat16")
 MATMUL_PRECISIONS = ("default", "float32", "tensorfloat32", "bfloat16")
 

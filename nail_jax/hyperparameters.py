@@ -2,12 +2,11 @@
 
 One rule per kind of field, so that `ONAILConfig`, `BCConfig`, `TrainConfig`, `OnlineConfig`, `SACConfig`
 and `PPOConfig` refuse the same nonsense with the same message: a learning rate is positive, a count of
-steps, samples or environments is a positive integer, a discount lies in [0, 1), layer widths are
-positive, a penalty weight is non-negative, a seed is a non-negative integer, and every other real-valued
-field (an entropy floor or target, a reward scale) is finite: NaN and inf never reach a traced program, where
-they would turn a whole run into NaN without a word. A value that a rule rejects
-raises a ConfigError naming the field, the value found and the fix (`nail_jax.errors.describe`), before
-anything is traced.
+steps, samples or environments is a positive integer, a discount lies in [0, 1), layer widths are positive,
+a penalty weight is non-negative, a seed is a non-negative integer, and every other real-valued field (an
+entropy floor or target, a reward scale) is finite: NaN and inf never reach a traced program, where they
+would turn a whole run into NaN without a word. A value that a rule rejects raises a ConfigError naming the
+field, the value found and the fix (`nail_jax.errors.describe`), before anything is traced.
 """
 from __future__ import annotations
 
