@@ -18,6 +18,7 @@ import jax
 import numpy as np
 
 import nail_jax as nj
+from experiments.argtypes import nonnegative_int, positive_int
 from nail_jax.envs.gymnasium import collect_demonstrations, evaluate
 
 
@@ -25,12 +26,12 @@ def main(argv=None):
     """Collect demonstrations in a Gymnasium MuJoCo env, train O-NAIL on them and evaluate in Gymnasium."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="Hopper-v5")
-    p.add_argument("--num-demos", type=int, default=10)
-    p.add_argument("--iterations", type=int, default=10)
-    p.add_argument("--critic-steps", type=int, default=200)
-    p.add_argument("--actor-steps", type=int, default=2000)
-    p.add_argument("--eval-episodes", type=int, default=5)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--num-demos", type=positive_int, default=10)
+    p.add_argument("--iterations", type=positive_int, default=10)
+    p.add_argument("--critic-steps", type=positive_int, default=200)
+    p.add_argument("--actor-steps", type=positive_int, default=2000)
+    p.add_argument("--eval-episodes", type=positive_int, default=5)
+    p.add_argument("--seed", type=nonnegative_int, default=0)
     p.add_argument("--out", default="runs/gymnasium-hopper")
     args = p.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)

@@ -64,6 +64,18 @@ def test_evaluate_a_saved_policy_in_gymnasium(tmp_path):
     assert expert.mean() > r.mean()  # the PD expert beats an untrained policy
 
 
+@pytest.mark.parametrize("flag,value", [("--num-demos", "0"), ("--actor-steps", "-5"), ("--seed", "-1")])
+def test_gymnasium_example_refuses_bad_flags_by_name(flag, value, capsys):
+    import importlib.util
+    path = os.path.join(os.path.dirname(__file__), os.pardir, "examples", "gymnasium_hopper.py")
+    spec = importlib.util.spec_from_file_location("gymnasium_hopper_example", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    with pytest.raises(SystemExit) as e:  # refused while parsing, before any demo is collected
+        example.main([flag, value])
+    assert e.value.code == 2 and f"argument {flag}: expected a" in capsys.readouterr().err
+
+
 def test_minari_export_and_load_round_trip(tmp_path, monkeypatch):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
     ds = nj.load_demos("pointmass")
