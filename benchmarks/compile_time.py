@@ -60,6 +60,8 @@ def measure(algorithm: str, flags: list[str], concurrent: bool) -> dict:
 
 
 def main(argv=None) -> int:
+    """Compile the CLI program once per variant, each in a fresh process; print the table, write the rows to
+    --out after each one, and return 0 if any variant was measured (1 if none was)."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--algorithm", default="onail", help="which CLI's program (onail, valuedice, bc, nail, airl, gail)")
     p.add_argument("--variants", nargs="+", default=None, choices=sorted(VARIANTS),
