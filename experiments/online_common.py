@@ -43,6 +43,8 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--buffer-size", type=positive_int, default=1_000_000, help="replay buffer transitions per seed")
     p.add_argument("--actor-lr", type=float, default=3e-4, help="policy learning rate")
     p.add_argument("--critic-lr", type=float, default=3e-4, help="soft Q learning rate")
+    p.add_argument("--tau", type=float, default=0.005,
+                   help="target critics' averaging rate in (0, 1] (Polyak: smaller moves the soft Q targets more slowly)")
     p.add_argument("--gradient-penalty", type=float, default=0.0, help="discriminator gradient-penalty weight")
     p.add_argument("--observation", choices=sorted(online.observations.BUILTIN), default="state_action",
                    help="what the discriminator sees: (s,a), s, or (s,s')")
@@ -91,7 +93,8 @@ def make_config(algorithm: str, args, env_name: str, ds, act_dim: int) -> online
     episode_length = args.episode_length or ds.metadata.get("episode_length") or nj.envs.default_episode_length(env_name)
     floor = getattr(args, "entropy_floor", None)
     sac = SACConfig(num_envs=args.num_envs, batch_size=args.batch_size, buffer_size=args.buffer_size,
-                    gamma=args.gamma, actor_lr=args.actor_lr, critic_lr=args.critic_lr, hidden=tuple(args.hidden))
+                    gamma=args.gamma, actor_lr=args.actor_lr, critic_lr=args.critic_lr, tau=args.tau,
+                    hidden=tuple(args.hidden))
     return online.OnlineConfig(
         algorithm=algorithm, estimator=getattr(args, "estimator", "bce"), observation=args.observation,
         disentangled=getattr(args, "disentangled", False), iterations=iterations,

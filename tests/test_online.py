@@ -310,3 +310,16 @@ def test_nail_cli_floors_the_entropy_at_minus_the_action_dimension_by_default():
     assert floor("nail", "--entropy-floor=none") is None and floor("airl") is None
     with pytest.raises(SystemExit):
         floor("nail", "--entropy-floor=low")
+
+
+def test_online_cli_passes_sac_flags_and_refuses_a_bad_tau():
+    from experiments.common import load_dataset
+    from experiments.online_common import build_parser, make_config
+
+    args = build_parser("airl", "").parse_args(["--env=pointmass", "--tau=0.01", "--critic-lr=1e-4"])
+    ds, name, env = load_dataset(args)
+    sac = make_config("airl", args, name, ds, env.action_size).sac
+    assert (sac.tau, sac.critic_lr) == (0.01, 1e-4)
+    args.tau = 1.5
+    with pytest.raises(nj.ConfigError, match="tau: expected a target-network step size"):
+        nj.online.train.check_config(make_config("airl", args, name, ds, env.action_size))
