@@ -44,7 +44,7 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--actor-lr", type=float, default=3e-4, help="policy learning rate")
     p.add_argument("--critic-lr", type=float, default=3e-4, help="soft Q learning rate")
     p.add_argument("--tau", type=float, default=0.005,
-                   help="target critics' averaging rate in (0, 1] (Polyak: smaller moves the soft Q targets more slowly)")
+                   help="target critics' averaging rate in (0, 1] (smaller: the soft Q targets move more slowly)")
     p.add_argument("--gradient-penalty", type=float, default=0.0, help="discriminator gradient-penalty weight")
     p.add_argument("--observation", choices=sorted(online.observations.BUILTIN), default="state_action",
                    help="what the discriminator sees: (s,a), s, or (s,s')")
