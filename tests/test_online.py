@@ -297,14 +297,19 @@ def test_online_cli_writes_outputs_with_reward_transfer(tmp_path):
     assert a.shape == (2,) and np.all(np.abs(a) <= 1)
 
 
-def test_nail_cli_floors_the_entropy_at_minus_the_action_dimension_by_default():
+def _cli_config(algorithm, *flags):
+    """The OnlineConfig that the online CLI builds from these flags on the point mass (nothing is traced)."""
     from experiments.common import load_dataset
     from experiments.online_common import build_parser, make_config
 
+    args = build_parser(algorithm, "").parse_args(["--env=pointmass", *flags])
+    ds, name, env = load_dataset(args)
+    return make_config(algorithm, args, name, ds, env.action_size)
+
+
+def test_nail_cli_floors_the_entropy_at_minus_the_action_dimension_by_default():
     def floor(algorithm, *flags):
-        args = build_parser(algorithm, "").parse_args(["--env=pointmass", *flags])
-        ds, name, env = load_dataset(args)
-        return make_config(algorithm, args, name, ds, env.action_size).entropy_floor
+        return _cli_config(algorithm, *flags).entropy_floor
 
     assert floor("nail") == -2.0 and floor("nail", "--entropy-floor=-0.5") == -0.5
     assert floor("nail", "--entropy-floor=none") is None and floor("airl") is None
@@ -313,13 +318,7 @@ def test_nail_cli_floors_the_entropy_at_minus_the_action_dimension_by_default():
 
 
 def test_online_cli_passes_sac_flags_and_refuses_a_bad_tau():
-    from experiments.common import load_dataset
-    from experiments.online_common import build_parser, make_config
-
-    args = build_parser("airl", "").parse_args(["--env=pointmass", "--tau=0.01", "--critic-lr=1e-4"])
-    ds, name, env = load_dataset(args)
-    sac = make_config("airl", args, name, ds, env.action_size).sac
+    sac = _cli_config("airl", "--tau=0.01", "--critic-lr=1e-4").sac
     assert (sac.tau, sac.critic_lr) == (0.01, 1e-4)
-    args.tau = 1.5
     with pytest.raises(nj.ConfigError, match="tau: expected a target-network step size"):
-        nj.online.train.check_config(make_config("airl", args, name, ds, env.action_size))
+        nj.online.train.check_config(_cli_config("airl", "--tau=1.5"))
