@@ -17,6 +17,10 @@ from nail_jax.rl.sac import SACConfig
 from nail_jax.stats import mean_ci95, normalized_score
 
 DEFAULT_ENV_STEPS = {"pointmass": 100_000}  # Brax environments: 20M
+# The flags that map one-to-one onto a config field take that field's default, so the CLI and the library
+# cannot drift apart; the run-shape flags (--num-envs, --policy-steps, ...) have CLI-sized defaults of their own.
+_SAC = SACConfig()
+_ONLINE = online.OnlineConfig()
 
 
 def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
@@ -38,14 +42,17 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
                    help="behavioural-cloning steps on the demonstrations before the first rollout (the paper's "
                         "remedy for non-overlapping support; needs expert actions)")
     p.add_argument("--disc-steps", type=positive_int, default=8, help="discriminator gradient steps per iteration")
-    p.add_argument("--disc-lr", type=float, default=3e-4, help="discriminator learning rate")
-    p.add_argument("--batch-size", type=positive_int, default=256, help="SAC and discriminator minibatch size")
-    p.add_argument("--buffer-size", type=positive_int, default=1_000_000, help="replay buffer transitions per seed")
-    p.add_argument("--actor-lr", type=float, default=3e-4, help="policy learning rate")
-    p.add_argument("--critic-lr", type=float, default=3e-4, help="soft Q learning rate")
-    p.add_argument("--tau", type=float, default=0.005,
+    p.add_argument("--disc-lr", type=float, default=_ONLINE.disc_lr, help="discriminator learning rate")
+    p.add_argument("--batch-size", type=positive_int, default=_SAC.batch_size,
+                   help="SAC and discriminator minibatch size")
+    p.add_argument("--buffer-size", type=positive_int, default=_SAC.buffer_size,
+                   help="replay buffer transitions per seed")
+    p.add_argument("--actor-lr", type=float, default=_SAC.actor_lr, help="policy learning rate")
+    p.add_argument("--critic-lr", type=float, default=_SAC.critic_lr, help="soft Q learning rate")
+    p.add_argument("--tau", type=float, default=_SAC.tau,
                    help="target critics' averaging rate in (0, 1] (smaller: the soft Q targets move more slowly)")
-    p.add_argument("--gradient-penalty", type=float, default=0.0, help="discriminator gradient-penalty weight")
+    p.add_argument("--gradient-penalty", type=float, default=_ONLINE.gradient_penalty_weight,
+                   help="discriminator gradient-penalty weight")
     p.add_argument("--observation", choices=sorted(online.observations.BUILTIN), default="state_action",
                    help="what the discriminator sees: (s,a), s, or (s,s')")
     choices = online.reward_models.ESTIMATORS[algorithm]

@@ -317,8 +317,13 @@ def test_nail_cli_floors_the_entropy_at_minus_the_action_dimension_by_default():
         floor("nail", "--entropy-floor=low")
 
 
-def test_online_cli_passes_sac_flags_and_refuses_a_bad_tau():
+def test_online_cli_passes_sac_flags_keeps_library_defaults_and_refuses_a_bad_tau():
     sac = _cli_config("airl", "--tau=0.01", "--critic-lr=1e-4").sac
     assert (sac.tau, sac.critic_lr) == (0.01, 1e-4)
+    # Without the flags, the config keeps the library's own defaults (the parser reads them from the dataclasses).
+    config, lib = _cli_config("airl"), nj.online.OnlineConfig()
+    for field in ("tau", "actor_lr", "critic_lr", "batch_size", "buffer_size"):
+        assert getattr(config.sac, field) == getattr(lib.sac, field), field
+    assert (config.disc_lr, config.gradient_penalty_weight) == (lib.disc_lr, lib.gradient_penalty_weight)
     with pytest.raises(nj.ConfigError, match="tau: expected a target-network step size"):
         nj.online.train.check_config(_cli_config("airl", "--tau=1.5"))
