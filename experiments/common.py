@@ -34,6 +34,9 @@ PAPER = {
     "valuedice": dict(iterations=200_000, eval_every=2_000),  # 6 steps each: 1.2M steps, eval every 12k
     "bc": dict(iterations=200, eval_every=10),  # validation blocks of 500 steps: up to 100k steps
 }
+# The flags that map one-to-one onto a config field take that field's default (BC's also serve the O-NAIL and
+# ValueDice warm start), so the CLI and the library cannot drift apart.
+_BC = nj.BCConfig()
 
 
 def add_shared_arguments(p: argparse.ArgumentParser) -> None:
@@ -100,23 +103,25 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
                    help="N_pi actor steps per iteration (paper default)" if algorithm != "bc"
                    else "BC steps between validation checks (500)")
     p.add_argument("--eval-every", type=positive_int, default=d["eval_every"], help="iterations between evaluations")
-    p.add_argument("--batch-size", type=positive_int, default=256, help="minibatch size")
+    p.add_argument("--batch-size", type=positive_int, default=_BC.batch_size, help="minibatch size")
     if algorithm != "bc":
         p.add_argument("--actor-lr", type=float, default=None, help="policy learning rate (paper default)")
         p.add_argument("--critic-lr", type=float, default=None, help="critic learning rate (paper default)")
-        p.add_argument("--gradient-penalty", type=float, default=0.0, help="critic gradient-penalty weight")
-        p.add_argument("--bc-max-steps", type=positive_int, default=100_000,
+        p.add_argument("--gradient-penalty", type=float, default=nj.ONAILConfig.gradient_penalty_weight,
+                       help="critic gradient-penalty weight")
+        p.add_argument("--bc-max-steps", type=positive_int, default=_BC.max_steps,
                        help="max BC warm-start steps (early stopping)")
         p.add_argument("--compute-dtype", choices=list(nj.precision.COMPUTE_DTYPES), default="float32",
                        help="dtype of the policy and critic activations; parameters and losses stay float32")
     else:
-        p.add_argument("--lr", type=float, default=1e-4, help="BC learning rate")
-        p.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay")
-    p.add_argument("--bc-patience", type=positive_int, default=20,
+        p.add_argument("--lr", type=float, default=_BC.lr, help="BC learning rate")
+        p.add_argument("--weight-decay", type=float, default=_BC.weight_decay, help="AdamW weight decay")
+    p.add_argument("--bc-patience", type=positive_int, default=_BC.patience,
                    help="validation checks without improvement before BC stops")
     p.add_argument("--init-states", choices=["all", "first"], default="all",
                    help="s0 of the critic: all expert states (O-NAIL) or the first state of each trajectory")
-    p.add_argument("--scan-unroll", type=positive_int, default=1, help="gradient steps per lax.scan loop trip")
+    p.add_argument("--scan-unroll", type=positive_int, default=nj.TrainConfig.scan_unroll,
+                   help="gradient steps per lax.scan loop trip")
     return p
 
 
@@ -148,7 +153,7 @@ def make_config(algorithm: str, args, ds: nj.Dataset) -> nj.TrainConfig:
     bc_kwargs = dict(hidden=hidden, batch_size=args.batch_size, patience=args.bc_patience)
     if algorithm == "bc":
         bc_kwargs.update(lr=args.lr, weight_decay=args.weight_decay,
-                         eval_interval_steps=500 if args.actor_steps is None else args.actor_steps)
+                         eval_interval_steps=_BC.eval_interval_steps if args.actor_steps is None else args.actor_steps)
         bc_kwargs["max_steps"] = args.iterations * bc_kwargs["eval_interval_steps"]
         algo = None
     else:

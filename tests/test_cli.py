@@ -154,6 +154,25 @@ def test_cli_refuses_bad_seeds_and_counts_when_parsing(tmp_path, capsys, module,
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("algorithm", ["onail", "valuedice", "bc"])
+def test_offline_cli_without_flags_keeps_the_library_defaults(algorithm):
+    import nail_jax as nj
+    from experiments import common
+
+    config = common.make_config(algorithm, common.build_parser(algorithm, "").parse_args(["--env=pointmass"]),
+                                nj.load_demos("pointmass"))
+    bc = nj.BCConfig()
+    fields = ["batch_size", "patience", "lr", "weight_decay", "eval_interval_steps"]
+    fields += ["max_steps"] if algorithm != "bc" else []  # BC's max_steps is --iterations blocks of steps
+    for field in fields:
+        assert getattr(config.bc, field) == getattr(bc, field), field
+    assert config.scan_unroll == nj.TrainConfig.scan_unroll
+    if algorithm != "bc":
+        algo = nj.offline.ALGORITHMS[algorithm][0]()
+        for field in ("batch_size", "gamma", "gradient_penalty_weight", "critic_lr", "actor_lr"):
+            assert getattr(config.algo, field) == getattr(algo, field), field
+
+
 def test_cli_help_describes_every_flag():
     out = subprocess.run([sys.executable, "-m", "experiments.onail", "--help"], capture_output=True, text=True,
                          check=True).stdout
