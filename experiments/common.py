@@ -101,13 +101,14 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
                        help="N_Q critic steps per iteration (paper default)")
     p.add_argument("--actor-steps", type=positive_int, default=None,
                    help="N_pi actor steps per iteration (paper default)" if algorithm != "bc"
-                   else "BC steps between validation checks (500)")
+                   else f"BC steps between validation checks ({_BC.eval_interval_steps})")
     p.add_argument("--eval-every", type=positive_int, default=d["eval_every"], help="iterations between evaluations")
     p.add_argument("--batch-size", type=positive_int, default=_BC.batch_size, help="minibatch size")
     if algorithm != "bc":
         p.add_argument("--actor-lr", type=float, default=None, help="policy learning rate (paper default)")
         p.add_argument("--critic-lr", type=float, default=None, help="critic learning rate (paper default)")
-        p.add_argument("--gradient-penalty", type=float, default=nj.ONAILConfig.gradient_penalty_weight,
+        algo = nj.offline.ALGORITHMS[algorithm][0]  # its config class: ONAILConfig or ValueDiceConfig
+        p.add_argument("--gradient-penalty", type=float, default=algo.gradient_penalty_weight,
                        help="critic gradient-penalty weight")
         p.add_argument("--bc-max-steps", type=positive_int, default=_BC.max_steps,
                        help="max BC warm-start steps (early stopping)")
