@@ -43,6 +43,9 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
                         "remedy for non-overlapping support; needs expert actions)")
     p.add_argument("--disc-steps", type=positive_int, default=8, help="discriminator gradient steps per iteration")
     p.add_argument("--disc-lr", type=float, default=_ONLINE.disc_lr, help="discriminator learning rate")
+    p.add_argument("--disc-window", type=positive_int, default=_ONLINE.disc_window,
+                   help="iterations of agent samples the discriminator draws from (1: the fresh ones, Algorithm 1; "
+                        "more: also the replay buffer's last ones, which damps the policy-discriminator cycle)")
     p.add_argument("--batch-size", type=positive_int, default=_SAC.batch_size,
                    help="SAC and discriminator minibatch size")
     p.add_argument("--buffer-size", type=positive_int, default=_SAC.buffer_size,
@@ -108,7 +111,7 @@ def make_config(algorithm: str, args, env_name: str, ds, act_dim: int) -> online
         rollout_length=args.rollout_length,
         warmup_steps=args.rollout_length if args.warmup_steps is None else args.warmup_steps, bc_steps=args.bc_steps,
         fixed_horizon=args.fixed_horizon, entropy_floor=-float(act_dim) if floor == "auto" else floor,
-        disc_steps=args.disc_steps, disc_batch_size=args.batch_size, disc_lr=args.disc_lr,
+        disc_steps=args.disc_steps, disc_window=args.disc_window, disc_batch_size=args.batch_size, disc_lr=args.disc_lr,
         disc_hidden=tuple(args.hidden), gradient_penalty_weight=args.gradient_penalty, policy_steps=args.policy_steps,
         sac=sac, eval_every=eval_every, eval_episodes=args.eval_episodes, episode_length=int(episode_length),
         matmul_precision=args.matmul_precision, deferred_eval=args.deferred_eval)

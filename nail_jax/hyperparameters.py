@@ -20,7 +20,7 @@ from nail_jax.precision import check_matmul_precision, network_dtype
 COUNTS = frozenset({
     "batch_size", "disc_batch_size", "buffer_size", "num_envs", "episode_length", "updates_per_iteration",
     "iterations", "eval_every", "eval_episodes", "rollout_length", "scan_unroll", "patience", "unroll_length",
-    "num_minibatches", "epochs",
+    "num_minibatches", "epochs", "disc_window",
 })
 
 # Real-valued fields with a range besides the learning rates, gamma, tau and the weights: name -> (lower

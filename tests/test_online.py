@@ -274,6 +274,21 @@ def test_fixed_horizon_trains_without_termination_and_evaluates_with_it():
     np.testing.assert_array_equal(np.asarray(m.stochastic_return), 3.0)
 
 
+def test_disc_window_draws_the_fresh_samples_until_older_ones_are_stored(pointmass):
+    """With no warm-up, the first iteration's buffer holds only its own fresh segment, so a window of 3
+    iterations clips to it and draws exactly what Algorithm 1's window of 1 draws; from the second iteration
+    on it also draws the first one's transitions, and the discriminator differs."""
+    env, demos = pointmass
+    run = lambda w: jax.jit(online.make_train(tiny_config("nail", iterations=2, eval_every=1, warmup_steps=0,
+                                                          disc_steps=3, policy_steps=2, disc_window=w),
+                                              env, demos))(jax.random.key(0))[1]
+    one, three = run(1), run(3)
+    np.testing.assert_array_equal(one.disc_loss_after[:2], three.disc_loss_after[:2])
+    assert one.disc_loss_after[2] != three.disc_loss_after[2]
+    with pytest.raises(nj.ConfigError, match="disc_window"):
+        online.make_train(tiny_config("nail", disc_window=0), env, demos)
+
+
 def test_online_cli_writes_outputs_with_reward_transfer(tmp_path):
     from experiments.online_common import main
 
@@ -324,6 +339,8 @@ def test_online_cli_passes_sac_flags_keeps_library_defaults_and_refuses_a_bad_ta
     config, lib = _cli_config("airl"), nj.online.OnlineConfig()
     for field in ("tau", "actor_lr", "critic_lr", "batch_size", "buffer_size"):
         assert getattr(config.sac, field) == getattr(lib.sac, field), field
-    assert (config.disc_lr, config.gradient_penalty_weight) == (lib.disc_lr, lib.gradient_penalty_weight)
+    assert (config.disc_lr, config.gradient_penalty_weight, config.disc_window) == (
+        lib.disc_lr, lib.gradient_penalty_weight, lib.disc_window)
+    assert _cli_config("nail", "--disc-window=4").disc_window == 4
     with pytest.raises(nj.ConfigError, match="tau: expected a target-network step size"):
         nj.online.train.check_config(_cli_config("airl", "--tau=1.5"))

@@ -77,6 +77,23 @@ def test_replay_buffer_wraps_around_and_samples_written_rows():
     assert set(np.unique(replay.sample(small, jax.random.key(1), 50)["x"])) == {7.0}
 
 
+def test_replay_sample_recent_draws_the_last_rows_across_the_wrap():
+    """The window of the newest n rows draws what indexing the newest batch would; it wraps around the
+    ring, and a window wider than what is stored clips to the rows written so far."""
+    ex = {"x": jnp.zeros((2,))}
+    buf = replay.init(ex, 6)
+    for i in range(4):  # rows [4, 4, 2, 2, 3, 3], ptr 2: the newest two are rows 0-1, the two before 4-5
+        buf = replay.add(buf, {"x": jnp.array([10.0 * (i + 1), 10.0 * (i + 1) + 1])})
+    k = jax.random.key(3)
+    newest = jnp.array([40.0, 41.0])
+    np.testing.assert_array_equal(replay.sample_recent(buf, k, 64, 2)["x"],
+                                  newest[jax.random.randint(k, (64,), 0, 2)])
+    assert set(np.unique(replay.sample_recent(buf, k, 200, 4)["x"])) == {30.0, 31.0, 40.0, 41.0}
+    assert set(np.unique(replay.sample_recent(buf, k, 400, 100)["x"])) == {20.0, 21.0, 30.0, 31.0, 40.0, 41.0}
+    one = replay.add(replay.init(ex, 6), {"x": jnp.array([7.0, 8.0])})
+    assert set(np.unique(replay.sample_recent(one, k, 100, 6)["x"])) == {7.0, 8.0}
+
+
 def test_sac_learns_pointmass():
     env = nj.envs.make_env("pointmass")
     cfg = SACConfig(num_envs=8, episode_length=100, batch_size=128, buffer_size=20_000, updates_per_iteration=8,

@@ -4,7 +4,8 @@ One iteration, all on the device inside one compiled program:
   1. collect `rollout_length` steps of `num_envs` environments with the current policy (`lax.scan` over
      steps, `vmap` over environments), stored in the device-resident replay buffer;
   2. pi~ <- pi: the frozen snapshot of the policy that produced those samples;
-  3. `disc_steps` discriminator steps, expert minibatches against minibatches of the fresh samples;
+  3. `disc_steps` discriminator steps, expert minibatches against minibatches of the fresh samples (or of
+     the last `disc_window` iterations' samples);
   4. `policy_steps` soft actor-critic steps on the buffer, with the reward of the frozen discriminator and
      pi~ (NAIL's r_lb = log phi~ + log pi~, as r_adv with a KL(pi || pi~) term; AIRL's nu_bar; GAIL's
      reward), see `reward_models`.
@@ -32,6 +33,7 @@ from nail_jax.offline import bc as bc_lib
 from nail_jax.online import observations as obs_lib
 from nail_jax.online.reward_models import RewardModel, Samples, make_reward_model
 from nail_jax.precision import with_matmul_precision
+from nail_jax.rl import replay
 from nail_jax.rl import sac as sac_lib
 from nail_jax.rl.vec_env import Transition
 
@@ -65,6 +67,11 @@ class OnlineConfig:
     # whose entropy is higher. GAIL tunes its alpha toward sac.target_entropy instead.
     entropy_floor: float | None = None
     disc_steps: int = 50
+    # Iterations of agent transitions the discriminator draws from: 1 is Algorithm 1 (the fresh samples of pi~
+    # alone); W > 1 draws from the last W iterations' rows of the replay buffer (the warm-up's random actions
+    # too while fewer are stored), so phi~ estimates q over a mixture of the last W policies rather than over
+    # pi~'s own distribution: a damping of the policy-discriminator cycle outside the paper's Algorithm 1.
+    disc_window: int = 1
     disc_batch_size: int = 256
     disc_lr: float = 3e-4
     disc_hidden: tuple = (256, 256)
@@ -261,10 +268,13 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
         agent = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), segment)  # [T * N, ...]
         disc_params, disc_state, pi_tilde = carry.disc_params, carry.disc_opt, carry.pi_tilde_params
         B = config.disc_batch_size
+        window = config.disc_window * config.env_steps_per_iteration  # the fresh segment is the newest rows
 
         def disc_loss(p, k):
             k_e, k_a, k_gp = jax.random.split(k, 3)
-            return model.loss(p, _sample(dd, k_e, B), _sample(agent, k_a, B), pi_tilde, k_gp)
+            a = replay.sample_recent(s.buffer, k_a, B, window)  # window 1: the same draws as from `agent`
+            return model.loss(p, _sample(dd, k_e, B), Samples(a.obs, a.action, a.next_obs, a.terminated),
+                              pi_tilde, k_gp)
 
         if transfer:
             before = after = acc = nan

@@ -43,3 +43,14 @@ def sample(buf: ReplayBuffer, key: Array, batch_size: int) -> Any:
     """Uniform rows (with replacement) among those written so far."""
     idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buf.size, 1))
     return jax.tree.map(lambda d: d[idx], buf.data)
+
+
+def sample_recent(buf: ReplayBuffer, key: Array, batch_size: int, rows: Array | int) -> Any:
+    """Uniform rows (with replacement) among the `rows` written last, clipped to those written so far.
+
+    Row j of that window is the j-th oldest of them, so a window of the last n rows of a batch inserted by
+    `add` draws exactly what `batch[randint(key, (batch_size,), 0, n)]` would draw.
+    """
+    rows = jnp.clip(rows, 1, jnp.maximum(buf.size, 1))
+    idx = (buf.ptr - rows + jax.random.randint(key, (batch_size,), 0, rows)) % buf.capacity
+    return jax.tree.map(lambda d: d[idx], buf.data)
