@@ -82,7 +82,7 @@ def test_replay_sample_recent_draws_the_last_rows_across_the_wrap():
     ring, and a window wider than what is stored clips to the rows written so far."""
     ex = {"x": jnp.zeros((2,))}
     buf = replay.init(ex, 6)
-    for i in range(4):  # rows [4, 4, 2, 2, 3, 3], ptr 2: the newest two are rows 0-1, the two before 4-5
+    for i in range(4):  # rows [40, 41, 20, 21, 30, 31], ptr 2: the newest two are rows 0-1, the two before 4-5
         buf = replay.add(buf, {"x": jnp.array([10.0 * (i + 1), 10.0 * (i + 1) + 1])})
     k = jax.random.key(3)
     newest = jnp.array([40.0, 41.0])

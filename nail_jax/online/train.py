@@ -70,7 +70,8 @@ class OnlineConfig:
     # Iterations of agent transitions the discriminator draws from: 1 is Algorithm 1 (the fresh samples of pi~
     # alone); W > 1 draws from the last W iterations' rows of the replay buffer (the warm-up's random actions
     # too while fewer are stored), so phi~ estimates q over a mixture of the last W policies rather than over
-    # pi~'s own distribution: a damping of the policy-discriminator cycle outside the paper's Algorithm 1.
+    # pi~'s own distribution. Outside Algorithm 1; meant to damp the policy-discriminator cycle, it made NAIL
+    # on halfcheetah no steadier (README).
     disc_window: int = 1
     disc_batch_size: int = 256
     disc_lr: float = 3e-4
