@@ -142,7 +142,7 @@ class OnlineMetrics(NamedTuple):
     gradient_steps: Array  # policy (SAC) gradient steps
     stochastic_return: Array
     deterministic_return: Array
-    disc_loss_before: Array  # discriminator objective on the fresh samples, before this iteration's steps
+    disc_loss_before: Array  # discriminator objective on its agent samples (see disc_window), before the steps
     disc_loss_after: Array  # ... and after them (NaN in reward transfer)
     disc_accuracy: Array
     reward_expert: Array  # mean learned reward on expert transitions
