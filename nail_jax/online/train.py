@@ -195,9 +195,14 @@ class OnlineProgram(NamedTuple):
         return carry.sac.policy_params
 
 
+def _samples(x: ExpertData | Transition) -> Samples:
+    """The discriminator's view of expert data or agent transitions: (s, a, s', terminated)."""
+    return Samples(x.obs, x.action, x.next_obs, x.terminated)
+
+
 def _sample(x: ExpertData | Transition, key: Array, n: int) -> Samples:
     i = jax.random.randint(key, (n,), 0, x.obs.shape[0])
-    return Samples(x.obs[i], x.action[i], x.next_obs[i], x.terminated[i])
+    return jax.tree.map(lambda v: v[i], _samples(x))
 
 
 def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: bool = False) -> OnlineProgram:
@@ -226,7 +231,7 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
 
     def reward_fn(b: Transition, aux):
         disc_params, pi_tilde = aux
-        return reward_of(disc_params, Samples(b.obs, b.action, b.next_obs, b.terminated), pi_tilde)
+        return reward_of(disc_params, _samples(b), pi_tilde)
 
     log_prior_fn = None
     if model.log_prior is not None:
@@ -274,8 +279,7 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
         def disc_loss(p, k):
             k_e, k_a, k_gp = jax.random.split(k, 3)
             a = replay.sample_recent(s.buffer, k_a, B, window)  # window 1: the same draws as from `agent`
-            return model.loss(p, _sample(dd, k_e, B), Samples(a.obs, a.action, a.next_obs, a.terminated),
-                              pi_tilde, k_gp)
+            return model.loss(p, _sample(dd, k_e, B), _samples(a), pi_tilde, k_gp)
 
         if transfer:
             before = after = acc = nan
