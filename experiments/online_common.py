@@ -73,6 +73,10 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
                        help="keep the policy's entropy above this many nats with a tuned multiplier on -log pi: a "
                             "number, 'auto' (minus the action dimension) or 'none'; NAIL's unstructured estimator "
                             "lets the entropy collapse without it")
+    if algorithm == "nail":
+        p.add_argument("--kl-weight", type=float, default=_ONLINE.kl_weight,
+                       help="weight >= 1 on KL(pi || pi~) in the policy step (1: Algorithm 1; more: shorter, "
+                            "proximal steps with the same fixed points and improvement guarantee)")
     p.add_argument("--eval-every", type=positive_int, default=None,
                    help="iterations between evaluations (default: ~20 in all)")
     p.add_argument("--transfer", action="store_true",
@@ -111,8 +115,9 @@ def make_config(algorithm: str, args, env_name: str, ds, act_dim: int) -> online
         rollout_length=args.rollout_length,
         warmup_steps=args.rollout_length if args.warmup_steps is None else args.warmup_steps, bc_steps=args.bc_steps,
         fixed_horizon=args.fixed_horizon, entropy_floor=-float(act_dim) if floor == "auto" else floor,
-        disc_steps=args.disc_steps, disc_window=args.disc_window, disc_batch_size=args.batch_size, disc_lr=args.disc_lr,
-        disc_hidden=tuple(args.hidden), gradient_penalty_weight=args.gradient_penalty, policy_steps=args.policy_steps,
+        disc_steps=args.disc_steps, disc_window=args.disc_window,
+        kl_weight=getattr(args, "kl_weight", _ONLINE.kl_weight), disc_batch_size=args.batch_size,
+        disc_lr=args.disc_lr, disc_hidden=tuple(args.hidden), gradient_penalty_weight=args.gradient_penalty, policy_steps=args.policy_steps,
         sac=sac, eval_every=eval_every, eval_episodes=args.eval_episodes, episode_length=int(episode_length),
         matmul_precision=args.matmul_precision, deferred_eval=args.deferred_eval)
 

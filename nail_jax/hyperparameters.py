@@ -32,6 +32,8 @@ RANGES = {
     "max_grad_norm": (0.0, False, math.inf, "a positive gradient norm", "max_grad_norm=1.0"),
     "min_obs_std": (0.0, False, math.inf, "a positive standard deviation", "min_obs_std=1e-3"),
     "gae_lambda": (0.0, True, 1.0, "a GAE lambda in [0, 1]", "gae_lambda=0.95"),
+    "kl_weight": (1.0, True, math.inf, "a weight >= 1 on KL(pi || pi~) (below 1 NAIL's policy objective is no "
+                  "longer a lower bound)", "kl_weight=1.0"),
 }
 
 
@@ -87,14 +89,14 @@ def check(config, may_be_zero: tuple[str, ...] = ()) -> None:
         elif name.endswith("hidden"):
             if not (len(v) >= 1 and all(isinstance(h, int) and h > 0 for h in v)):
                 raise ConfigError(describe(name, "a tuple of positive layer widths", v, "pass e.g. (256, 256)"))
-        elif name.endswith("_weight") or name.endswith("_cost") or name == "weight_decay":
-            if not (_is_real(v) and v >= 0):
-                raise ConfigError(describe(name, "a non-negative weight", v, f"pass {name}=0 to disable"))
         elif name in RANGES:
             low, low_ok, high, what, example = RANGES[name]
             if not (v is None and name == "fixed_alpha") and not (
                     _is_real(v) and (v >= low if low_ok else v > low) and v <= high):
                 raise ConfigError(describe(name, what, v, f"pass e.g. {example}"))
+        elif name.endswith("_weight") or name.endswith("_cost") or name == "weight_decay":
+            if not (_is_real(v) and v >= 0):
+                raise ConfigError(describe(name, "a non-negative weight", v, f"pass {name}=0 to disable"))
         elif name == "seed" or name.endswith("_seed"):
             check_seed(name, v)
         elif name == "compute_dtype":

@@ -108,18 +108,22 @@ def soft_optimal_policy(mdp: TabularMDP, reward: Array, num_iterations: int = 20
     return jax.nn.softmax(q, axis=-1)
 
 
-def nail_iteration(mdp: TabularMDP, pi_tilde: Array, expert: Array, greedy: bool = False) -> Array:
+def nail_iteration(mdp: TabularMDP, pi_tilde: Array, expert: Array, greedy: bool = False,
+                   kl_weight: float = 1.0) -> Array:
     """One exact step of Algorithm 1 (NAIL): the exact ratio, then policy improvement on J_NAIL,pi~.
 
     r_lb = log q/p^pi~ + log pi~. With greedy=False the step is one soft policy improvement
     pi ~ exp(Q^soft_{r_lb, pi~}); with greedy=True it solves the entropy-regularised RL problem for r_lb
     to optimality (the "full greedy step" that the theory allows, Theorem nail_alg).
+
+    kl_weight lambda >= 1 improves E[r_adv - lambda (log pi - log pi~)] instead (OnlineConfig.kl_weight),
+    with r_adv = log q/p^pi~: divided by lambda, the same problem for the reward r_adv / lambda + log pi~.
     Args: pi_tilde [S, A], expert q(s,a) [S, A]. Returns the new policy [S, A].
     """
-    r_lb = log_density_ratio(expert, stationary_distribution(mdp, pi_tilde)) + jnp.log(pi_tilde)
+    reward = log_density_ratio(expert, stationary_distribution(mdp, pi_tilde)) / kl_weight + jnp.log(pi_tilde)
     if greedy:
-        return soft_optimal_policy(mdp, r_lb)
-    return soft_policy_improvement(soft_q_function(mdp, r_lb, pi_tilde))
+        return soft_optimal_policy(mdp, reward)
+    return soft_policy_improvement(soft_q_function(mdp, reward, pi_tilde))
 
 
 def expected_next_q(mdp: TabularMDP, q: Array, pi: Array) -> Array:

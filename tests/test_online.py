@@ -164,6 +164,21 @@ def test_online_variants_run_and_stay_finite(kw, pointmass):
     _assert_finite(carry, m)
 
 
+def test_kl_weight_weighs_nails_prior_term_and_transfer_keeps_the_frozen_rewards_own_problem(pointmass):
+    """kl_weight is the alpha on NAIL's log pi - log pi~ (SAC reports it, no entropy floor here); reward transfer
+    trains on E[r_lb - log pi] with alpha 1; AIRL and GAIL, with no pi~ prior, refuse it."""
+    env, demos = pointmass
+    cfg = tiny_config("nail", iterations=1, eval_every=1, policy_steps=2, disc_steps=1, kl_weight=2.5)
+    carry, m = jax.jit(online.make_train(cfg, env, demos))(jax.random.key(0))
+    assert float(m.alpha[-1]) == 2.5
+    frozen = (carry.disc_params, carry.pi_tilde_params)
+    _, mt = jax.jit(online.make_transfer(cfg, env, demos))(jax.random.key(1), frozen)
+    assert float(mt.alpha[-1]) == 1.0
+    for algorithm in ("airl", "gail"):
+        with pytest.raises(nj.ConfigError, match=f"kl_weight: expected 1 unless algorithm='nail'.*{algorithm}"):
+            online.make_train(tiny_config(algorithm, kl_weight=2.0), env, demos)
+
+
 def test_entropy_floor_is_refused_for_gail(pointmass):
     env, demos = pointmass
     with pytest.raises(nj.ConfigError, match="entropy_floor.*GAIL"):
@@ -221,6 +236,7 @@ def test_bc_warm_start_starts_near_the_expert(pointmass):
     ("entropy_floor", float("nan"), "entropy_floor: expected a finite number, found nan"),
     ("sac.reward_scale", float("-inf"), "reward_scale: expected a finite number, found -inf"),
     ("sac.fixed_alpha", -1.0, "fixed_alpha: expected None or a non-negative temperature"),
+    ("kl_weight", 0.5, "kl_weight: expected a weight >= 1 on KL"),
 ])
 def test_online_config_errors_name_the_field_before_tracing(pointmass, field, value, pattern):
     """Every OnlineConfig field and its SACConfig's are range-checked by name (nail_jax.hyperparameters),
@@ -342,5 +358,6 @@ def test_online_cli_passes_sac_flags_keeps_library_defaults_and_refuses_a_bad_ta
     assert (config.disc_lr, config.gradient_penalty_weight, config.disc_window) == (
         lib.disc_lr, lib.gradient_penalty_weight, lib.disc_window)
     assert _cli_config("nail", "--disc-window=4").disc_window == 4
+    assert _cli_config("nail").kl_weight == lib.kl_weight and _cli_config("nail", "--kl-weight=3").kl_weight == 3.0
     with pytest.raises(nj.ConfigError, match="tau: expected a target-network step size"):
         nj.online.train.check_config(_cli_config("airl", "--tau=1.5"))

@@ -99,6 +99,34 @@ def test_nail_iterations_decrease_reverse_kl_monotonically(greedy, seed):
     np.testing.assert_allclose(pi, expert_pi, atol=1e-3)
 
 
+@pytest.mark.parametrize("greedy", [False, True])
+def test_kl_weight_keeps_the_monotone_decrease_and_the_fixed_point_with_shorter_steps(greedy):
+    """OnlineConfig.kl_weight: improving E[r_adv - lambda (log pi - log pi~)] with lambda = 3 lowers the bound
+    by (lambda - 1) E[KL(pi || pi~)], zero at pi~, so the reverse KL still falls at every step and reaches the
+    expert; each step stays closer to pi~ than at lambda = 1."""
+    mdp, expert_pi, _ = _problem(2)
+    q = tabular.stationary_distribution(mdp, expert_pi)
+    uniform = jnp.full((S, A), 1.0 / A, jnp.float64)
+    rkl = lambda pi: tabular.reverse_kl(tabular.stationary_distribution(mdp, pi), q)
+    step = jax.jit(lambda pi, lam: tabular.nail_iteration(mdp, pi, q, greedy=greedy, kl_weight=lam))
+
+    def step_kl(pi_new):  # E_{d^pi_new}[KL(pi_new || pi~)] from pi~ = uniform
+        d = tabular.stationary_distribution(mdp, pi_new).sum(-1)
+        return jnp.sum(d * jnp.sum(pi_new * (jnp.log(pi_new) - jnp.log(uniform)), -1))
+
+    first_1, first_3 = step(uniform, 1.0), step(uniform, 3.0)
+    assert step_kl(first_3) < 0.5 * step_kl(first_1)
+    assert rkl(first_1) < rkl(first_3) < rkl(uniform)
+    pi, kls = uniform, [rkl(uniform)]
+    for _ in range(180 if greedy else 900):
+        pi = step(pi, 3.0)
+        kls.append(rkl(pi))
+    kls = np.array(kls)
+    assert np.all(np.diff(kls) <= 1e-13), np.diff(kls).max()
+    assert kls[-1] < 1e-6, kls[-1]
+    np.testing.assert_allclose(pi, expert_pi, atol=1e-3)
+
+
 def test_airl_bce_optimum_recovers_lower_bound_reward():
     """Corollary AIRLisNAIL: logits nu_bar - log pi~ trained by BCE give nu_bar = r_lb of pi~."""
     mdp, expert_pi, pi_tilde = _problem()

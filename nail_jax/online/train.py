@@ -73,6 +73,12 @@ class OnlineConfig:
     # pi~'s own distribution. Outside Algorithm 1; meant to damp the policy-discriminator cycle, it made NAIL
     # on halfcheetah no steadier (README).
     disc_window: int = 1
+    # NAIL: the weight lambda >= 1 on KL(pi || pi~) in the policy step, E[r_adv - lambda (log pi - log pi~)]
+    # (1: Eq. lb_objective). It lowers the bound by (lambda - 1) E[KL], which is zero at pi = pi~, so the bound
+    # stays tight there, Theorem nail_alg's improvement guarantee holds, and the fixed points are the same; each
+    # step moves less far from pi~ (pi proportional to pi~ exp(Q/lambda) with Q the soft Q of r_adv: a proximal
+    # step of size 1/lambda). Reward transfer keeps 1: the frozen reward's own problem is E[r_lb - log pi].
+    kl_weight: float = 1.0
     disc_batch_size: int = 256
     disc_lr: float = 3e-4
     disc_hidden: tuple = (256, 256)
@@ -158,6 +164,10 @@ def check_config(config: OnlineConfig) -> None:
     """Raise a ConfigError naming the field and the fix for any invalid `OnlineConfig` value."""
     hyperparameters.check(config, may_be_zero=("warmup_steps", "bc_steps"))
     hyperparameters.check(config.sac)
+    if config.kl_weight != 1.0 and config.algorithm != "nail":
+        raise ConfigError(describe("kl_weight", "1 unless algorithm='nail' (the weight on NAIL's KL(pi || pi~); "
+                                   f"{config.algorithm} has no pi~ prior in its policy step)", config.kl_weight,
+                                   "drop kl_weight or use algorithm='nail'"))
     hyperparameters.check_divides(config.iterations, config.eval_every)
 
 
@@ -220,7 +230,10 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
                               obs_dim, act_dim, config.disc_hidden, config.sac.gamma, config.disentangled,
                               config.gradient_penalty_weight)
     # NAIL and AIRL solve the entropy-regularised problem E[r - log pi] exactly (alpha = 1); GAIL tunes alpha.
+    # NAIL's alpha weighs log pi - log pi~, i.e. KL(pi || pi~), so kl_weight is its alpha.
     alpha = config.sac.fixed_alpha if model.entropy_alpha is None else model.entropy_alpha
+    if model.log_prior is not None and not transfer:
+        alpha = alpha * config.kl_weight
     if config.entropy_floor is not None and alpha is None:
         raise ConfigError(describe("entropy_floor", "None for GAIL, whose alpha is tuned toward sac.target_entropy",
                                    config.entropy_floor, "set sac.target_entropy instead"))
