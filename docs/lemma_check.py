@@ -1,9 +1,12 @@
 """The counts behind README's note on Lemma 1 (exact tabular MDPs, float64).
 
     python docs/lemma_check.py
-Part 1: on 300 random 5x3 MDPs (gamma 0.9), 10 random policies each: how many improve J_NAIL,pi~ over
-pi~ and how many of those still have a larger reverse KL. Part 2: on 40 random MDPs, whether NAIL's
-iterations (soft improvement; full greedy steps) decrease the reverse KL monotonically.
+Part 1: on 300 random 5x3 MDPs (gamma 0.9), 10 random policies each: how many improve J_NAIL,pi~ over pi~ and
+how many of those still have a larger reverse KL. Part 1b: the same MDPs with 10 policies each near pi~ (log
+pi~ plus noise of scale 0.3), for J (kl_weight 1) and for J_lambda with kl_weight 1/(1 - gamma) = 10
+(OnlineConfig.kl_weight), which is a true lower bound, and the largest ratio of the state-marginal KL to the
+policy KL. Part 2: on 40 random MDPs, whether NAIL's iterations (soft improvement; full greedy steps) decrease
+the reverse KL monotonically.
 """
 import jax
 import jax.numpy as jnp
@@ -26,6 +29,29 @@ for seed in range(300):
             improving += 1
             violations += int(tabular.reverse_kl(tabular.stationary_distribution(mdp, pi), q) >= -j_tilde)
 print(f"Lemma 1: {violations} of {improving} improving random policies had a larger reverse KL")
+
+ratio = 0.0  # the largest KL(d^pi || d^pi~) / E_{d^pi}[KL(pi || pi~)]: any lambda >= 1 + ratio closes the gap
+for lam in (1.0, 10.0):
+    improving = violations = 0
+    for seed in range(300):
+        ks = jax.random.split(jax.random.key(seed), 4)
+        mdp = tabular.random_mdp(ks[0], 5, 3, 0.9)
+        q = tabular.stationary_distribution(mdp, tabular.random_policy(ks[1], 5, 3, 0.7))
+        pt = tabular.random_policy(ks[2], 5, 3)
+        r_lb = jnp.log(q / tabular.stationary_distribution(mdp, pt)) + jnp.log(pt)
+        j_tilde = tabular.lower_bound_objective(mdp, pt, r_lb)
+        for j in range(10):
+            noise = jax.random.normal(jax.random.fold_in(ks[3], 100 + j), (5, 3), jnp.float64)
+            pi = jax.nn.softmax(jnp.log(pt) + 0.3 * noise, axis=-1)
+            p, p_tilde = tabular.stationary_distribution(mdp, pi), tabular.stationary_distribution(mdp, pt)
+            step_kl = jnp.sum(p * (jnp.log(pi) - jnp.log(pt)))
+            ratio = max(ratio, float(tabular.reverse_kl(p.sum(-1), p_tilde.sum(-1)) / step_kl))
+            if tabular.lower_bound_objective(mdp, pi, r_lb, pt, lam) > j_tilde:
+                improving += 1
+                violations += int(tabular.reverse_kl(tabular.stationary_distribution(mdp, pi), q) >= -j_tilde)
+    print(f"Lemma 1 near pi~, kl_weight {lam:g}: {violations} of {improving} improving policies had a larger "
+          "reverse KL")
+print(f"largest KL(d^pi || d^pi~) / E[KL(pi || pi~)] near pi~: {ratio:.3f} (the bound: gamma/(1 - gamma) = 9)")
 
 for greedy in (False, True):
     bad, worst = 0, 0.0

@@ -32,8 +32,8 @@ RANGES = {
     "max_grad_norm": (0.0, False, math.inf, "a positive gradient norm", "max_grad_norm=1.0"),
     "min_obs_std": (0.0, False, math.inf, "a positive standard deviation", "min_obs_std=1e-3"),
     "gae_lambda": (0.0, True, 1.0, "a GAE lambda in [0, 1]", "gae_lambda=0.95"),
-    "kl_weight": (1.0, True, math.inf, "a weight >= 1 on KL(pi || pi~) (below 1 NAIL's policy objective is no "
-                  "longer a lower bound)", "kl_weight=1.0"),
+    "kl_weight": (1.0, True, math.inf, "a weight >= 1 on KL(pi || pi~) (1 is NAIL's own objective; less would "
+                  "weigh the KL below it)", "kl_weight=1.0"),
 }
 
 

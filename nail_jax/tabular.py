@@ -83,9 +83,15 @@ def reverse_kl(p: Array, q: Array) -> Array:
     return jnp.sum(p * (jnp.log(p) - jnp.log(q)))
 
 
-def lower_bound_objective(mdp: TabularMDP, pi: Array, reward_lb: Array) -> Array:
-    """J(pi) = E_{p^pi}[r_lb - log pi]   (Eq. lb_objective)."""
-    return jnp.sum(stationary_distribution(mdp, pi) * (reward_lb - jnp.log(pi)))
+def lower_bound_objective(mdp: TabularMDP, pi: Array, reward_lb: Array, pi_tilde: Array | None = None,
+                          kl_weight: float = 1.0) -> Array:
+    """J(pi) = E_{p^pi}[r_lb - log pi]   (Eq. lb_objective); with kl_weight lambda and pi_tilde [S, A],
+    J_lambda(pi) = J(pi) - (lambda - 1) E_{p^pi}[log pi - log pi~], the objective of OnlineConfig.kl_weight."""
+    p = stationary_distribution(mdp, pi)
+    j = jnp.sum(p * (reward_lb - jnp.log(pi)))
+    if pi_tilde is None:
+        return j
+    return j - (kl_weight - 1.0) * jnp.sum(p * (jnp.log(pi) - jnp.log(pi_tilde)))
 
 
 def soft_policy_improvement(q_soft: Array) -> Array:
@@ -116,8 +122,9 @@ def nail_iteration(mdp: TabularMDP, pi_tilde: Array, expert: Array, greedy: bool
     pi ~ exp(Q^soft_{r_lb, pi~}); with greedy=True it solves the entropy-regularised RL problem for r_lb
     to optimality (the "full greedy step" that the theory allows, Theorem nail_alg).
 
-    kl_weight lambda >= 1 improves E[r_adv - lambda (log pi - log pi~)] instead (OnlineConfig.kl_weight),
-    with r_adv = log q/p^pi~: divided by lambda, the same problem for the reward r_adv / lambda + log pi~.
+    kl_weight lambda >= 1 improves J_lambda = E[r_adv - lambda (log pi - log pi~)] instead
+    (OnlineConfig.kl_weight), with r_adv = log q/p^pi~: divided by lambda, the same problem for the reward
+    r_adv / lambda + log pi~.
     Args: pi_tilde [S, A], expert q(s,a) [S, A]. Returns the new policy [S, A].
     """
     reward = log_density_ratio(expert, stationary_distribution(mdp, pi_tilde)) / kl_weight + jnp.log(pi_tilde)

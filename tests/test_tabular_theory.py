@@ -127,6 +127,31 @@ def test_kl_weight_keeps_the_monotone_decrease_and_the_fixed_point_with_shorter_
     np.testing.assert_allclose(pi, expert_pi, atol=1e-3)
 
 
+def test_kl_weight_of_one_over_one_minus_gamma_makes_the_objective_a_true_lower_bound():
+    """KL(d^pi || d^pi~) <= gamma/(1 - gamma) E_{d^pi}[KL(pi || pi~)] (convexity of KL over the discounted mixture
+    of time steps, then the chain rule along the path), so with lambda = 1/(1 - gamma) the state-marginal gap of
+    J (the tightness test above) is paid for: J_lambda(pi) <= -KL(p^pi || q) for every pi, with equality at pi~,
+    and Lemma 1's implication holds. J itself (lambda = 1) lies above -KL for some of the same policies."""
+    lam = 1.0 / (1.0 - GAMMA)
+    above_at_one = 0
+    for seed in range(5):
+        mdp, expert_pi, pi_tilde = _problem(seed)
+        q = tabular.stationary_distribution(mdp, expert_pi)
+        p_tilde = tabular.stationary_distribution(mdp, pi_tilde)
+        r_lb = losses.lower_bound_reward(tabular.log_density_ratio(q, p_tilde), jnp.log(pi_tilde))
+        j = lambda pi, w: tabular.lower_bound_objective(mdp, pi, r_lb, pi_tilde, w)
+        np.testing.assert_allclose(j(pi_tilde, lam), -tabular.reverse_kl(p_tilde, q), atol=1e-12)
+        for i, eps in enumerate([0.03, 0.3, 1.0, 3.0] * 3):  # near pi~ and far from it
+            noise = jax.random.normal(jax.random.key(1000 * seed + i), (S, A), jnp.float64)
+            pi = jax.nn.softmax(jnp.log(pi_tilde) + eps * noise, axis=-1)
+            p = tabular.stationary_distribution(mdp, pi)
+            step_kl = jnp.sum(p * (jnp.log(pi) - jnp.log(pi_tilde)))
+            assert tabular.reverse_kl(p.sum(-1), p_tilde.sum(-1)) <= GAMMA / (1 - GAMMA) * step_kl + 1e-12
+            assert j(pi, lam) <= -tabular.reverse_kl(p, q) + 1e-12
+            above_at_one += int(j(pi, 1.0) > -tabular.reverse_kl(p, q) + 1e-6)
+    assert above_at_one > 0
+
+
 def test_airl_bce_optimum_recovers_lower_bound_reward():
     """Corollary AIRLisNAIL: logits nu_bar - log pi~ trained by BCE give nu_bar = r_lb of pi~."""
     mdp, expert_pi, pi_tilde = _problem()

@@ -74,10 +74,11 @@ class OnlineConfig:
     # on halfcheetah no steadier (README).
     disc_window: int = 1
     # NAIL: the weight lambda >= 1 on KL(pi || pi~) in the policy step, E[r_adv - lambda (log pi - log pi~)]
-    # (1: Eq. lb_objective). It lowers the bound by (lambda - 1) E[KL], which is zero at pi = pi~, so the bound
-    # stays tight there, Theorem nail_alg's improvement guarantee holds, and the fixed points are the same; each
-    # step moves less far from pi~ (pi proportional to pi~ exp(Q/lambda) with Q the soft Q of r_adv: a proximal
-    # step of size 1/lambda). Reward transfer keeps 1: the frozen reward's own problem is E[r_lb - log pi].
+    # (1: Eq. lb_objective). It lowers J by (lambda - 1) E[KL(pi || pi~)], zero at pi = pi~, so the fixed points
+    # stay; each step moves less far from pi~ (pi proportional to pi~ exp(Q/lambda), Q the soft Q of r_adv: a
+    # proximal step of size 1/lambda). From lambda = 1/(1 - gamma) on, J_lambda is a true lower bound on
+    # -KL(p^pi || q), which J itself is not in the step-based form (README "Theory, checked exactly"). Reward
+    # transfer keeps 1: the frozen reward's own problem is E[r_lb - log pi].
     kl_weight: float = 1.0
     disc_batch_size: int = 256
     disc_lr: float = 3e-4
