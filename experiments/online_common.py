@@ -76,7 +76,8 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     if algorithm == "nail":
         p.add_argument("--kl-weight", type=float, default=_ONLINE.kl_weight,
                        help="weight >= 1 on KL(pi || pi~) in the policy step (1: Algorithm 1; more: shorter, "
-                            "proximal steps with the same fixed points and improvement guarantee)")
+                            "proximal steps with the same fixed points; from 1/(1 - gamma) on the objective is a "
+                            "true lower bound; see README)")
     p.add_argument("--eval-every", type=positive_int, default=None,
                    help="iterations between evaluations (default: ~20 in all)")
     p.add_argument("--transfer", action="store_true",
