@@ -117,8 +117,9 @@ def make_config(algorithm: str, args, env_name: str, ds, act_dim: int) -> online
         warmup_steps=args.rollout_length if args.warmup_steps is None else args.warmup_steps, bc_steps=args.bc_steps,
         fixed_horizon=args.fixed_horizon, entropy_floor=-float(act_dim) if floor == "auto" else floor,
         disc_steps=args.disc_steps, disc_window=args.disc_window,
-        kl_weight=getattr(args, "kl_weight", _ONLINE.kl_weight), disc_batch_size=args.batch_size,
-        disc_lr=args.disc_lr, disc_hidden=tuple(args.hidden), gradient_penalty_weight=args.gradient_penalty, policy_steps=args.policy_steps,
+        kl_weight=getattr(args, "kl_weight", _ONLINE.kl_weight),
+        disc_batch_size=args.batch_size, disc_lr=args.disc_lr, disc_hidden=tuple(args.hidden),
+        gradient_penalty_weight=args.gradient_penalty, policy_steps=args.policy_steps,
         sac=sac, eval_every=eval_every, eval_episodes=args.eval_episodes, episode_length=int(episode_length),
         matmul_precision=args.matmul_precision, deferred_eval=args.deferred_eval)
 

@@ -101,9 +101,9 @@ def test_nail_iterations_decrease_reverse_kl_monotonically(greedy, seed):
 
 @pytest.mark.parametrize("greedy", [False, True])
 def test_kl_weight_keeps_the_monotone_decrease_and_the_fixed_point_with_shorter_steps(greedy):
-    """OnlineConfig.kl_weight: improving E[r_adv - lambda (log pi - log pi~)] with lambda = 3 lowers the bound
-    by (lambda - 1) E[KL(pi || pi~)], zero at pi~, so the reverse KL still falls at every step and reaches the
-    expert; each step stays closer to pi~ than at lambda = 1."""
+    """OnlineConfig.kl_weight: improving J_lambda = E[r_adv - lambda (log pi - log pi~)] with lambda = 3, which is
+    J lowered by (lambda - 1) E[KL(pi || pi~)], zero at pi~: the reverse KL still falls at every step and reaches
+    the expert, and each step stays closer to pi~ than at lambda = 1."""
     mdp, expert_pi, _ = _problem(2)
     q = tabular.stationary_distribution(mdp, expert_pi)
     uniform = jnp.full((S, A), 1.0 / A, jnp.float64)
