@@ -15,40 +15,41 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 from nail_jax import tabular  # noqa: E402
 
-improving = violations = 0
-for seed in range(300):
-    ks = jax.random.split(jax.random.key(seed), 4)
-    mdp = tabular.random_mdp(ks[0], 5, 3, 0.9)
-    q = tabular.stationary_distribution(mdp, tabular.random_policy(ks[1], 5, 3, 0.7))
-    pt = tabular.random_policy(ks[2], 5, 3)
-    r_lb = jnp.log(q / tabular.stationary_distribution(mdp, pt)) + jnp.log(pt)
-    j_tilde = tabular.lower_bound_objective(mdp, pt, r_lb)
-    for j in range(10):
-        pi = tabular.random_policy(jax.random.fold_in(ks[3], j), 5, 3)
-        if tabular.lower_bound_objective(mdp, pi, r_lb) > j_tilde:
-            improving += 1
-            violations += int(tabular.reverse_kl(tabular.stationary_distribution(mdp, pi), q) >= -j_tilde)
-print(f"Lemma 1: {violations} of {improving} improving random policies had a larger reverse KL")
 
-ratio = 0.0  # the largest KL(d^pi || d^pi~) / E_{d^pi}[KL(pi || pi~)]: any lambda >= 1 + ratio closes the gap
-for lam in (1.0, 10.0):
+def lemma_count(policy, kl_weight=1.0):
+    """(improving, violations) over the 300 MDPs: policies pi = policy(pi~, key) with J_lambda(pi) > J(pi~), and
+    how many of those have a reverse KL of at least pi~'s; also the largest KL(d^pi || d^pi~) / E[KL(pi || pi~)]."""
     improving = violations = 0
+    ratio = 0.0  # any lambda >= 1 + ratio closes the state-marginal gap for these policies
     for seed in range(300):
         ks = jax.random.split(jax.random.key(seed), 4)
         mdp = tabular.random_mdp(ks[0], 5, 3, 0.9)
         q = tabular.stationary_distribution(mdp, tabular.random_policy(ks[1], 5, 3, 0.7))
         pt = tabular.random_policy(ks[2], 5, 3)
-        r_lb = jnp.log(q / tabular.stationary_distribution(mdp, pt)) + jnp.log(pt)
+        p_tilde = tabular.stationary_distribution(mdp, pt)
+        r_lb = jnp.log(q / p_tilde) + jnp.log(pt)
         j_tilde = tabular.lower_bound_objective(mdp, pt, r_lb)
         for j in range(10):
-            noise = jax.random.normal(jax.random.fold_in(ks[3], 100 + j), (5, 3), jnp.float64)
-            pi = jax.nn.softmax(jnp.log(pt) + 0.3 * noise, axis=-1)
-            p, p_tilde = tabular.stationary_distribution(mdp, pi), tabular.stationary_distribution(mdp, pt)
-            step_kl = jnp.sum(p * (jnp.log(pi) - jnp.log(pt)))
-            ratio = max(ratio, float(tabular.reverse_kl(p.sum(-1), p_tilde.sum(-1)) / step_kl))
-            if tabular.lower_bound_objective(mdp, pi, r_lb, pt, lam) > j_tilde:
+            pi = policy(pt, jax.random.fold_in(ks[3], j))
+            p = tabular.stationary_distribution(mdp, pi)
+            ratio = max(ratio, float(tabular.reverse_kl(p.sum(-1), p_tilde.sum(-1))
+                                     / jnp.sum(p * (jnp.log(pi) - jnp.log(pt)))))
+            if tabular.lower_bound_objective(mdp, pi, r_lb, pt, kl_weight) > j_tilde:
                 improving += 1
-                violations += int(tabular.reverse_kl(tabular.stationary_distribution(mdp, pi), q) >= -j_tilde)
+                violations += int(tabular.reverse_kl(p, q) >= -j_tilde)
+    return improving, violations, ratio
+
+
+improving, violations, _ = lemma_count(lambda pt, key: tabular.random_policy(key, 5, 3))
+print(f"Lemma 1: {violations} of {improving} improving random policies had a larger reverse KL")
+
+
+def near(pt, key):
+    return jax.nn.softmax(jnp.log(pt) + 0.3 * jax.random.normal(jax.random.fold_in(key, 100), (5, 3)), axis=-1)
+
+
+for lam in (1.0, 10.0):
+    improving, violations, ratio = lemma_count(near, lam)
     print(f"Lemma 1 near pi~, kl_weight {lam:g}: {violations} of {improving} improving policies had a larger "
           "reverse KL")
 print(f"largest KL(d^pi || d^pi~) / E[KL(pi || pi~)] near pi~: {ratio:.3f} (the bound: gamma/(1 - gamma) = 9)")
