@@ -23,8 +23,9 @@ COUNTS = frozenset({
     "num_minibatches", "epochs", "disc_window",
 })
 
-# Real-valued fields with a range besides the learning rates, gamma, tau and the weights: name -> (lower
-# bound, whether the bound itself is allowed, upper bound, what it is, an example).
+# Real-valued fields with a range besides the learning rates, gamma, tau and the non-negative weights (a weight
+# named here, kl_weight, takes this range instead): name -> (lower bound, whether the bound itself is allowed,
+# upper bound, what it is, an example).
 RANGES = {
     "init_alpha": (0.0, False, math.inf, "a positive temperature (it is learned as log alpha)", "init_alpha=1.0"),
     "fixed_alpha": (0.0, True, math.inf, "None or a non-negative temperature", "fixed_alpha=1.0"),
