@@ -33,14 +33,17 @@ def rollouts(env, path: str, key):
     return map(np.asarray, jax.jit(jax.vmap(episode))(jax.random.split(key, EPISODES)))
 
 
+def _fmt(values) -> str:
+    return "[" + ", ".join(f"{v:.1f}" for v in values) + "]"
+
+
 def main(run_dirs: list[str]) -> None:
     env = envs.make_env("halfcheetah")
     paths = [("expert", "nail_jax/demos/halfcheetah_expert.msgpack")] + [(d, f"{d}/policy.msgpack") for d in run_dirs]
     for name, path in paths:
         obs, reward, x = rollouts(env, path, jax.random.key(0))
         pitch = obs[:, :, 1]
-        fmt = lambda v: "[" + ", ".join(f"{u:.1f}" for u in v) + "]"
-        print(f"{name}: returns {fmt(reward.sum(1))}, final x {fmt(x[:, -1])}, mean pitch {pitch.mean():.2f}, "
+        print(f"{name}: returns {_fmt(reward.sum(1))}, final x {_fmt(x[:, -1])}, mean pitch {pitch.mean():.2f}, "
               f"upside down {np.mean(np.abs(pitch) > np.pi / 2):.3f}")
 
 

@@ -33,7 +33,7 @@ def lemma_count(policy, kl_weight=1.0):
             pi = policy(pt, jax.random.fold_in(ks[3], j))
             p = tabular.stationary_distribution(mdp, pi)
             ratio = max(ratio, float(tabular.reverse_kl(p.sum(-1), p_tilde.sum(-1))
-                                     / jnp.sum(p * (jnp.log(pi) - jnp.log(pt)))))
+                                     / tabular.expected_policy_kl(p, pi, pt)))
             if tabular.lower_bound_objective(mdp, pi, r_lb, pt, kl_weight) > j_tilde:
                 improving += 1
                 violations += int(tabular.reverse_kl(p, q) >= -j_tilde)

@@ -83,6 +83,11 @@ def reverse_kl(p: Array, q: Array) -> Array:
     return jnp.sum(p * (jnp.log(p) - jnp.log(q)))
 
 
+def expected_policy_kl(p: Array, pi: Array, pi_tilde: Array) -> Array:
+    """E_{(s,a)~p}[log pi(a|s) - log pi~(a|s)], i.e. E_{d^pi}[KL(pi(.|s) || pi~(.|s))] for p = p^pi. [S, A] -> []."""
+    return jnp.sum(p * (jnp.log(pi) - jnp.log(pi_tilde)))
+
+
 def lower_bound_objective(mdp: TabularMDP, pi: Array, reward_lb: Array, pi_tilde: Array | None = None,
                           kl_weight: float = 1.0) -> Array:
     """J(pi) = E_{p^pi}[r_lb - log pi]   (Eq. lb_objective); with kl_weight lambda and pi_tilde [S, A],
@@ -91,7 +96,7 @@ def lower_bound_objective(mdp: TabularMDP, pi: Array, reward_lb: Array, pi_tilde
     j = jnp.sum(p * (reward_lb - jnp.log(pi)))
     if pi_tilde is None:
         return j
-    return j - (kl_weight - 1.0) * jnp.sum(p * (jnp.log(pi) - jnp.log(pi_tilde)))
+    return j - (kl_weight - 1.0) * expected_policy_kl(p, pi, pi_tilde)
 
 
 def soft_policy_improvement(q_soft: Array) -> Array:

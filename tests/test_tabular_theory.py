@@ -111,8 +111,7 @@ def test_kl_weight_keeps_the_monotone_decrease_and_the_fixed_point_with_shorter_
     step = jax.jit(lambda pi, lam: tabular.nail_iteration(mdp, pi, q, greedy=greedy, kl_weight=lam))
 
     def step_kl(pi_new):  # E_{d^pi_new}[KL(pi_new || pi~)] from pi~ = uniform
-        d = tabular.stationary_distribution(mdp, pi_new).sum(-1)
-        return jnp.sum(d * jnp.sum(pi_new * (jnp.log(pi_new) - jnp.log(uniform)), -1))
+        return tabular.expected_policy_kl(tabular.stationary_distribution(mdp, pi_new), pi_new, uniform)
 
     first_1, first_3 = step(uniform, 1.0), step(uniform, 3.0)
     assert step_kl(first_3) < 0.5 * step_kl(first_1)
@@ -145,7 +144,7 @@ def test_kl_weight_of_one_over_one_minus_gamma_makes_the_objective_a_true_lower_
             noise = jax.random.normal(jax.random.key(1000 * seed + i), (S, A), jnp.float64)
             pi = jax.nn.softmax(jnp.log(pi_tilde) + eps * noise, axis=-1)
             p = tabular.stationary_distribution(mdp, pi)
-            step_kl = jnp.sum(p * (jnp.log(pi) - jnp.log(pi_tilde)))
+            step_kl = tabular.expected_policy_kl(p, pi, pi_tilde)
             assert tabular.reverse_kl(p.sum(-1), p_tilde.sum(-1)) <= GAMMA / (1 - GAMMA) * step_kl + 1e-12
             assert j(pi, lam) <= -tabular.reverse_kl(p, q) + 1e-12
             above_at_one += int(j(pi, 1.0) > -tabular.reverse_kl(p, q) + 1e-6)
