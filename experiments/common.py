@@ -67,6 +67,10 @@ def add_shared_arguments(p: argparse.ArgumentParser) -> None:
                    help="roll out every evaluation point's policy in one batch after training (same returns; "
                         "on a GPU much faster, since MJX rollouts are latency-bound); the progress bar then shows "
                         "the loss")
+    p.add_argument("--keep-eval-policies", action="store_true",
+                   help="also write every evaluation point's policy (all seeds, policy.msgpack's format) to "
+                        "OUTPUT_DIR/eval_policies/NNNNN.msgpack as it is reached, for nail_jax.io.load_policy, "
+                        "experiments.render or a look at what a dip in the curve was")
     p.add_argument("--output-dir", default=None, help="run folder (default runs/<algorithm>-<env>)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run in --output-dir")
     p.add_argument("--checkpoint-format", choices=["msgpack", "orbax"], default="msgpack",
@@ -463,8 +467,9 @@ def drive(algorithm: str, args, argv, setup) -> int:
           f"{'at once' if compiled.concurrent else 'one after the other'})")
 
     deferred = bool(getattr(program.config, "deferred_eval", False))
+    snap_params = jax.jit(jax.vmap(program.policy_params))
+    keep_policies = is_main and getattr(args, "keep_eval_policies", False)
     if deferred:  # the policy and evaluation key of every evaluation point, [seeds, ...] each, on the host
-        snap_params = jax.jit(jax.vmap(program.policy_params))
         chunk_key = jax.jit(jax.vmap(lambda c: jax.random.key_data(program.chunk_eval_key(c))))
         # One file per evaluation point, written once: keeping them in the checkpoint would rewrite all of
         # them after every evaluation (quadratic: 14 GB of writes for a paper-sized O-NAIL run).
@@ -493,6 +498,8 @@ def drive(algorithm: str, args, argv, setup) -> int:
             lambda k: jax.random.key_data(program.init_eval_key(k)))(keys)))] if deferred else []
         if deferred:
             write_snapshot(0, snapshots[0])
+        if keep_policies:
+            save_eval_policy(out, 0, exp, members, sh.to_host(snap_params(carry)))
 
     def save_checkpoint(n_done):
         host_carry = sh.to_host(carry)
@@ -524,6 +531,9 @@ def drive(algorithm: str, args, argv, setup) -> int:
                 if deferred:
                     snapshots.append((sh.to_host(snap_params(carry)), k_eval))
                     write_snapshot(i + 1, snapshots[-1])  # before the checkpoint that counts it
+                if keep_policies:
+                    save_eval_policy(out, i + 1, exp, members,
+                                     snapshots[-1][0] if deferred else sh.to_host(snap_params(carry)))
                 save_checkpoint(i + 1)
                 if is_main:  # the curve so far, readable while it runs and after a kill, without the checkpoint
                     nio.atomic_write_text(os.path.join(out, "metrics.csv"), metrics_csv(
@@ -659,7 +669,7 @@ def write_member_outputs(out, algorithm, env_name, members, exp: Experiment, car
     S = metrics.stochastic_return.shape[0] // len(members)
     scores = {}
     for g, (name, ds) in enumerate(zip(names, members)):
-        rows = lambda tree: jax.tree.map(lambda x: x[g * S:(g + 1) * S], tree)
+        rows = lambda tree: member_rows(tree, g, len(members))
         path = os.path.join(out, name)
         os.makedirs(path, exist_ok=True)
         nio.atomic_write_json(os.path.join(path, "config.json"), {
@@ -672,6 +682,33 @@ def write_member_outputs(out, algorithm, env_name, members, exp: Experiment, car
         "algorithm": algorithm, "env": env_name, "members": scores, "num_seeds": S, "wall_time_s": wall_s,
         "compile_time_s": compile_s, "device": device, "cpu": cpu_name(),
         "seed_updates_per_s": float(np.asarray(metrics.gradient_steps)[:, -1].sum() / wall_s)})
+
+
+def member_rows(tree, g: int, num_members: int):
+    """Member g's rows of a pytree whose leading axis holds `num_members` groups of seeds, member by member
+    (the layout `seed_inputs` gives a run of several datasets)."""
+    S = jax.tree.leaves(tree)[0].shape[0] // num_members
+    return jax.tree.map(lambda x: x[g * S:(g + 1) * S], tree)
+
+
+def save_run_policy(path: str, exp: Experiment, params, normalizer) -> None:
+    """policy.msgpack's format: a run's policy parameters (leaves [seeds, ...]) with the normaliser that
+    standardises their states, readable by `nail_jax.io.load_policy`."""
+    policy = exp.program.algorithm.policy
+    nio.save_policy(path, params, normalizer, policy.act_dim, policy.hidden,
+                    {"num_seeds": int(jax.tree.leaves(params)[0].shape[0]), "env": exp.env_name,
+                     "log_std_max": float(policy.log_std_max)})
+
+
+def save_eval_policy(out: str, i: int, exp: Experiment, members: list, params) -> None:
+    """Evaluation point i's policy of every seed (`params` on the host, leaves [seeds, ...]) as
+    OUT/eval_policies/{i:05d}.msgpack; a run of several datasets writes each member's in its own folder."""
+    n = len(members)
+    norms = exp.program.normalizer if n > 1 else [exp.program.normalizer]
+    dirs = [os.path.join(out, name) for name in member_names(members)] if n > 1 else [out]
+    for g, (d, norm) in enumerate(zip(dirs, norms)):
+        os.makedirs(os.path.join(d, "eval_policies"), exist_ok=True)
+        save_run_policy(os.path.join(d, "eval_policies", f"{i:05d}.msgpack"), exp, member_rows(params, g, n), norm)
 
 
 def write_outputs(out, algorithm, env_name, ds, exp: Experiment, carry, metrics, wall_s, compile_s, device,
@@ -695,10 +732,7 @@ def write_outputs(out, algorithm, env_name, ds, exp: Experiment, carry, metrics,
     nio.atomic_write_bytes(os.path.join(out, "curve.png"), png)
 
     program = exp.program
-    policy = program.algorithm.policy
-    nio.save_policy(os.path.join(out, "policy.msgpack"), program.policy_params(carry), normalizer,
-                    policy.act_dim, policy.hidden, {"num_seeds": int(S), "env": env_name,
-                                                    "log_std_max": float(policy.log_std_max)})
+    save_run_policy(os.path.join(out, "policy.msgpack"), exp, program.policy_params(carry), normalizer)
     norm = normalized_score(final, expert, random_)
     summary = {
         "algorithm": algorithm, "env": env_name, "num_seeds": int(S), "num_demos": ds.num_trajectories,

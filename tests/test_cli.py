@@ -332,12 +332,24 @@ def test_deferred_eval_cli_fills_every_evaluation_and_survives_resume(tmp_path, 
     cut = tmp_path / "cut"
     with monkeypatch.context() as m:
         m.setattr(common, "_StopFlag", StopAfterFirstChunk)
-        assert run("onail", "", [f"--output-dir={cut}"] + flags) == 130
+        assert run("onail", "", [f"--output-dir={cut}", "--keep-eval-policies"] + flags) == 130
     assert sorted(p.name for p in (cut / "eval_snapshots").iterdir()) == ["00000.msgpack", "00001.msgpack"]
+    assert sorted(p.name for p in (cut / "eval_policies").iterdir()) == ["00000.msgpack", "00001.msgpack"]
     monkeypatch.setattr(common, "CPU_DEFERRED_EVAL_ENVS", 4)  # one point (2 seeds x 2 episodes) per rollout
     assert run("onail", "", ["--resume", str(cut)]) == 0  # reads the saved snapshots back
     assert "in 3 rollouts of 1 points" in capsys.readouterr().out
     assert (cut / "metrics.csv").read_text() == (late / "metrics.csv").read_text()
+
+    # --keep-eval-policies (kept through the resume): every point's policy, loadable as policy.msgpack is
+    from nail_jax.io import load_policy
+
+    assert sorted(p.name for p in (cut / "eval_policies").iterdir()) == [f"0000{i}.msgpack" for i in range(3)]
+    obs = np.linspace(-1, 1, 2 * 4, dtype=np.float32).reshape(2, 4)  # point mass: 4-dim states
+    mode = lambda path, seed: np.asarray(load_policy(str(path), seed)(obs, deterministic=True))
+    for seed in (0, 1):
+        np.testing.assert_array_equal(mode(cut / "eval_policies" / "00002.msgpack", seed),
+                                      mode(cut / "policy.msgpack", seed))
+        assert not np.allclose(mode(cut / "eval_policies" / "00000.msgpack", seed), mode(cut / "policy.msgpack", seed))
 
 
 def test_concurrent_compile_gives_the_same_program_and_the_benchmark_times_the_variants(tmp_path, capsys):
