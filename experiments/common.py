@@ -64,7 +64,8 @@ def add_shared_arguments(p: argparse.ArgumentParser) -> None:
                    help="matmul input precision; parameters stay float32. Default float32 (exact); tensorfloat32 "
                         "doubles O-NAIL's GPU throughput (see README, Benchmarks); 'default' is the backend's choice")
     p.add_argument("--deferred-eval", action="store_true",
-                   help="roll out every evaluation point's policy in one batch after training (same returns; "
+                   help="roll out every evaluation point's policy in one batch after training (the same keys; "
+                        "the same returns up to rounding, which MuJoCo's dynamics can grow into evaluation noise; "
                         "on a GPU much faster, since MJX rollouts are latency-bound); the progress bar then shows "
                         "the loss")
     p.add_argument("--keep-eval-policies", action="store_true",

@@ -1,12 +1,13 @@
 """Running a program's chunks with deferred evaluation, shared by the offline and online programs.
 
-A program (`nail_jax.offline.train.TrainProgram`, `nail_jax.online.train.OnlineProgram`) is
-init(key, data) -> (carry, metrics) and chunk(carry, data) -> (carry, metrics), with an evaluation at the end
-of init and of each chunk. Under `deferred_eval` those evaluations return NaN, and the policy and PRNG key of
-every evaluation point are kept instead; after the last chunk all points are rolled out in one batched
-rollout with the same keys, which gives the same returns. On a GPU a 1000-step MJX rollout costs about the
-same for 10 or 10,000 environments (its steps are sequential and latency-bound), so this makes evaluation
-almost free.
+A program (`nail_jax.offline.train.TrainProgram`, `nail_jax.online.train.OnlineProgram`) is init(key, data) ->
+(carry, metrics) and chunk(carry, data) -> (carry, metrics), with an evaluation at the end of init and of each
+chunk. Under `deferred_eval` those evaluations return NaN, and the policy and PRNG key of every evaluation
+point are kept instead; after the last chunk all points are rolled out in one batched rollout with the same
+keys, which gives the same returns up to rounding (a larger batch may round differently, and MuJoCo's chaotic
+dynamics can grow that into evaluation noise: docs/reliability.md). On a GPU a 1000-step MJX rollout costs
+about the same for 10 or 10,000 environments (its steps are sequential and latency-bound), so this makes
+evaluation almost free.
 """
 from __future__ import annotations
 

@@ -90,7 +90,7 @@ class OnlineConfig:
     eval_episodes: int = 10
     episode_length: int = 1000
     matmul_precision: str = "float32"  # see nail_jax.precision
-    # Evaluate every evaluation point after training, in one batched rollout (same returns; nail_jax.deferred).
+    # Evaluate every evaluation point after training, in one batched rollout (same keys; nail_jax.deferred).
     deferred_eval: bool = False
 
     @property
