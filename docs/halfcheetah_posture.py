@@ -37,8 +37,8 @@ def policy_file(path: str):
 
 
 def make_rollouts(env, net):
-    """`rollouts((params, obs_mean, obs_std), key)`: observations [E, T, S], rewards [E, T] and torso x [E, T]
-    of EPISODES stochastic episodes; compiled once for every policy of the same network."""
+    """`rollouts((params, obs_mean, obs_std), keys [E])`: observations [E, T, S], rewards [E, T] and torso x
+    [E, T] of E stochastic episodes, one per key; compiled once for every policy of the same network."""
 
     def episode(policy, key):
         params, obs_mean, obs_std = policy
@@ -52,7 +52,7 @@ def make_rollouts(env, net):
         return jax.lax.scan(body, env.reset(k_reset), jax.random.split(k_act, STEPS))[1]
 
     run = jax.jit(jax.vmap(episode, in_axes=(None, 0)))
-    return lambda policy, key: map(np.asarray, run(policy, jax.random.split(key, EPISODES)))
+    return lambda policy, keys: map(np.asarray, run(policy, keys))
 
 
 def _fmt(values) -> str:
@@ -60,7 +60,7 @@ def _fmt(values) -> str:
 
 
 def describe(rollouts, policy) -> str:
-    obs, reward, x = rollouts(policy, jax.random.key(0))
+    obs, reward, x = rollouts(policy, jax.random.split(jax.random.key(0), EPISODES))
     pitch = obs[:, :, 1]
     return (f"returns {_fmt(reward.sum(1))}, final x {_fmt(x[:, -1])}, mean pitch {pitch.mean():.2f}, "
             f"upside down {np.mean(np.abs(pitch) > np.pi / 2):.3f}")
