@@ -469,7 +469,7 @@ def drive(algorithm: str, args, argv, setup) -> int:
 
     deferred = bool(getattr(program.config, "deferred_eval", False))
     snap_params = jax.jit(jax.vmap(program.policy_params))
-    keep_policies = is_main and getattr(args, "keep_eval_policies", False)
+    keep_policies = getattr(args, "keep_eval_policies", False)  # gathered by every process, written by the main one
     if deferred:  # the policy and evaluation key of every evaluation point, [seeds, ...] each, on the host
         chunk_key = jax.jit(jax.vmap(lambda c: jax.random.key_data(program.chunk_eval_key(c))))
         # One file per evaluation point, written once: keeping them in the checkpoint would rewrite all of
@@ -500,7 +500,7 @@ def drive(algorithm: str, args, argv, setup) -> int:
         if deferred:
             write_snapshot(0, snapshots[0])
         if keep_policies:
-            save_eval_policy(out, 0, exp, members, sh.to_host(snap_params(carry)))
+            save_eval_policy(out, 0, exp, members, sh.to_host(snap_params(carry)), is_main)
 
     def save_checkpoint(n_done):
         host_carry = sh.to_host(carry)
@@ -534,7 +534,7 @@ def drive(algorithm: str, args, argv, setup) -> int:
                     write_snapshot(i + 1, snapshots[-1])  # before the checkpoint that counts it
                 if keep_policies:
                     save_eval_policy(out, i + 1, exp, members,
-                                     snapshots[-1][0] if deferred else sh.to_host(snap_params(carry)))
+                                     snapshots[-1][0] if deferred else sh.to_host(snap_params(carry)), is_main)
                 save_checkpoint(i + 1)
                 if is_main:  # the curve so far, readable while it runs and after a kill, without the checkpoint
                     nio.atomic_write_text(os.path.join(out, "metrics.csv"), metrics_csv(
@@ -701,9 +701,12 @@ def save_run_policy(path: str, exp: Experiment, params, normalizer) -> None:
                      "log_std_max": float(policy.log_std_max)})
 
 
-def save_eval_policy(out: str, i: int, exp: Experiment, members: list, params) -> None:
+def save_eval_policy(out: str, i: int, exp: Experiment, members: list, params, is_main: bool = True) -> None:
     """Evaluation point i's policy of every seed (`params` on the host, leaves [seeds, ...]) as
-    OUT/eval_policies/{i:05d}.msgpack; a run of several datasets writes each member's in its own folder."""
+    OUT/eval_policies/{i:05d}.msgpack, written by the main process only; a run of several datasets writes
+    each member's in its own folder."""
+    if not is_main:
+        return
     n = len(members)
     norms = exp.program.normalizer if n > 1 else [exp.program.normalizer]
     dirs = [os.path.join(out, name) for name in member_names(members)] if n > 1 else [out]

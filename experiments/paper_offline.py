@@ -316,7 +316,8 @@ def main(argv=None) -> int:
     p.add_argument("--preset", choices=sorted(PRESETS), default="paper")
     p.add_argument("--no-deferred-eval", dest="deferred_eval", action="store_false",
                    help="evaluate inside the training loop (default: every evaluation point after training, in "
-                        "one batched rollout: the same returns up to rounding, and on a GPU about 11 s saved per evaluation)")
+                        "one batched rollout: the same returns up to rounding, and on a GPU about 11 s saved per "
+                        "evaluation)")
     p.add_argument("--group-demos", action=argparse.BooleanOptionalAction, default=True,
                    help="train the pending numbers of demos of one method and environment in one compiled call "
                         "(their seeds vmapped together: fewer compiles, and more seeds per step fill a GPU)")

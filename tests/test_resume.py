@@ -7,7 +7,10 @@ import subprocess
 import sys
 import time
 
+import jax
+import numpy as np
 import pytest
+from flax import serialization
 
 from experiments.common import run
 from nail_jax import checkpoint
@@ -20,7 +23,6 @@ ARGS = ["--env=pointmass", "--num-seeds=2", "--num-demos=4", "--iterations=12", 
 
 def _chunks_done(path):
     try:
-        from flax import serialization
         with open(path, "rb") as f:
             return serialization.msgpack_restore(f.read())["extra"]["chunks_done"]
     except Exception:
@@ -74,7 +76,13 @@ def test_killed_run_of_several_datasets_resumes_to_the_uninterrupted_result(tmp_
     # resumed run must write each member's folder as the uninterrupted run does.
     args = [a for a in ARGS if not a.startswith("--num-demos")] + ["--num-demos", "2", "4"]
     ref, out = tmp_path / "ref", tmp_path / "run"
-    assert run("onail", "", [f"--output-dir={ref}"] + args) == 0
+    assert run("onail", "", [f"--output-dir={ref}", "--keep-eval-policies"] + args) == 0
+    for member in ("2demos", "4demos"):  # each member's points in its own folder, with its own normaliser
+        kept = sorted((ref / member / "eval_policies").iterdir())
+        last, final = (serialization.msgpack_restore(f.read_bytes())
+                       for f in (kept[-1], ref / member / "policy.msgpack"))
+        assert len(kept) == 13 and not (ref / "eval_policies").exists()
+        assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(last), jax.tree.leaves(final)))
     proc = _start(out, args)
     _wait_for_checkpoint(proc, out / "checkpoint.msgpack", 2)
     proc.kill()
