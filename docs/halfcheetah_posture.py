@@ -12,28 +12,23 @@ collapse from one that stands.
 """
 import csv
 import glob
-import json
 import os
 import sys
 
 import jax
 import numpy as np
-from flax import serialization
 
-from nail_jax import distributions, envs, networks
+from nail_jax import distributions, envs
+from nail_jax.io import read_policy
 
 EPISODES, STEPS = 4, 1000
 EXPERT = "nail_jax/demos/halfcheetah_expert.msgpack"
 
 
 def policy_file(path: str):
-    """(network, (params, obs_mean, obs_std)) of a policy.msgpack, seed 0's params where it holds several."""
-    with open(path, "rb") as f:
-        payload = serialization.msgpack_restore(f.read())
-    meta = json.loads(payload["meta"])
-    net = networks.TanhGaussianPolicy(meta["act_dim"], tuple(meta["hidden"]), log_std_max=meta.get("log_std_max", 0.0))
-    params = jax.tree.map(lambda a: a[0], payload["params"]) if "num_seeds" in meta else payload["params"]
-    return net, (params, payload["obs_mean"], payload["obs_std"])
+    """(network, (params, obs_mean, obs_std)) of a policy file, seed 0's where it holds several."""
+    network, *policy = read_policy(path)
+    return network, tuple(policy)
 
 
 def make_rollouts(env, net):

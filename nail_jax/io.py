@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import numpy as np
@@ -90,14 +90,21 @@ def read_msgpack(path: str, what: str, missing_fix: str, unreadable_fix: str) ->
 _POLICY_KEYS = ("params", "obs_mean", "obs_std", "meta")
 
 
-def load_policy(path: str, seed_index: int | None = None) -> Callable:
-    """`act(obs, key, deterministic=False) -> action` of a saved policy, raw observations in.
+class SavedPolicy(NamedTuple):
+    """A saved policy as data: `network.apply(params, (obs - obs_mean) / obs_std)` gives the tanh-Gaussian's
+    (mean, log_std) [..., act_dim] for raw observations [..., obs_dim]."""
 
-    For a file holding several seeds, `seed_index` picks one (default 0).
-    """
-    import jax.numpy as jnp
+    network: Any  # nail_jax.networks.TanhGaussianPolicy
+    params: Any  # one seed's parameters
+    obs_mean: np.ndarray  # [obs_dim]
+    obs_std: np.ndarray  # [obs_dim]
 
-    from nail_jax import distributions, networks
+
+def read_policy(path: str, seed_index: int | None = None) -> SavedPolicy:
+    """The network, parameters and observation normaliser of a policy file written by `save_policy` (a run's
+    policy.msgpack or eval_policies/NNNNN.msgpack). For a file holding several seeds, `seed_index` picks one
+    (default 0). Pure data, so that one compiled function can take the policies of many files as arguments."""
+    from nail_jax import networks
 
     payload = read_msgpack(path, "policy", "pass a run's policy.msgpack (runs write it when they finish)",
                            "the file is incomplete (runs write policies atomically, so it was cut elsewhere, e.g. "
@@ -115,9 +122,21 @@ def load_policy(path: str, seed_index: int | None = None) -> Callable:
             raise NailError(describe("seed_index", f"an integer in [0, {n_seeds}) (the seeds in {path!r})",
                                      seed_index, f"pass --seed-index between 0 and {n_seeds - 1}"))
         params = jax.tree.map(lambda x: x[i], params)
-    policy = networks.TanhGaussianPolicy(meta["act_dim"], tuple(meta["hidden"]),
-                                         log_std_max=meta.get("log_std_max", 0.0))
-    mean_, std_ = jnp.asarray(payload["obs_mean"]), jnp.asarray(payload["obs_std"])
+    network = networks.TanhGaussianPolicy(meta["act_dim"], tuple(meta["hidden"]),
+                                          log_std_max=meta.get("log_std_max", 0.0))
+    return SavedPolicy(network, params, np.asarray(payload["obs_mean"]), np.asarray(payload["obs_std"]))
+
+
+def load_policy(path: str, seed_index: int | None = None) -> Callable:
+    """`act(obs, key, deterministic=False) -> action` of a saved policy (`read_policy`), raw observations in.
+
+    For a file holding several seeds, `seed_index` picks one (default 0).
+    """
+    import jax.numpy as jnp
+
+    from nail_jax import distributions
+
+    policy, params, mean_, std_ = read_policy(path, seed_index)
 
     @jax.jit
     def _dist(obs):
