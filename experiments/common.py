@@ -469,7 +469,13 @@ def drive(algorithm: str, args, argv, setup) -> int:
 
     deferred = bool(getattr(program.config, "deferred_eval", False))
     snap_params = jax.jit(jax.vmap(program.policy_params))
-    keep_policies = getattr(args, "keep_eval_policies", False)  # gathered by every process, written by the main one
+    keep_policies = getattr(args, "keep_eval_policies", False)
+
+    def keep_point(i):  # after point i's snapshot, if deferred, has been taken: its parameters are fetched once
+        if keep_policies:  # gathered by every process (to_host is collective), written by the main one
+            params = snapshots[-1][0] if deferred else sh.to_host(snap_params(carry))
+            save_eval_policy(out, i, exp, members, params, is_main)
+
     if deferred:  # the policy and evaluation key of every evaluation point, [seeds, ...] each, on the host
         chunk_key = jax.jit(jax.vmap(lambda c: jax.random.key_data(program.chunk_eval_key(c))))
         # One file per evaluation point, written once: keeping them in the checkpoint would rewrite all of
@@ -499,8 +505,7 @@ def drive(algorithm: str, args, argv, setup) -> int:
             lambda k: jax.random.key_data(program.init_eval_key(k)))(keys)))] if deferred else []
         if deferred:
             write_snapshot(0, snapshots[0])
-        if keep_policies:
-            save_eval_policy(out, 0, exp, members, sh.to_host(snap_params(carry)), is_main)
+        keep_point(0)
 
     def save_checkpoint(n_done):
         host_carry = sh.to_host(carry)
@@ -532,9 +537,7 @@ def drive(algorithm: str, args, argv, setup) -> int:
                 if deferred:
                     snapshots.append((sh.to_host(snap_params(carry)), k_eval))
                     write_snapshot(i + 1, snapshots[-1])  # before the checkpoint that counts it
-                if keep_policies:
-                    save_eval_policy(out, i + 1, exp, members,
-                                     snapshots[-1][0] if deferred else sh.to_host(snap_params(carry)), is_main)
+                keep_point(i + 1)
                 save_checkpoint(i + 1)
                 if is_main:  # the curve so far, readable while it runs and after a kill, without the checkpoint
                     nio.atomic_write_text(os.path.join(out, "metrics.csv"), metrics_csv(
