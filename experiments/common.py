@@ -39,6 +39,10 @@ PAPER = {
 _BC = nj.BCConfig()
 
 
+BACKEND_HELP = ("Brax physics backend: mjx (default); mujoco, the same tasks stepped by MuJoCo's C engine on the host, "
+                "for CPU runs (rollouts several times faster, compiled in seconds: benchmarks/host_physics.py); "
+                "or Brax's generalized, positional, spring")
+
 def add_shared_arguments(p: argparse.ArgumentParser) -> None:
     """The flags every CLI (offline and online) takes: data, evaluation, seeds, outputs, devices."""
     p.add_argument("--env", default=None,
@@ -52,7 +56,7 @@ def add_shared_arguments(p: argparse.ArgumentParser) -> None:
                    help="rollouts per evaluation (stochastic and deterministic)")
     p.add_argument("--episode-length", type=positive_int, default=None,
                    help="steps per evaluation rollout (default: the env's, 1000 for Brax)")
-    p.add_argument("--backend", default="mjx", help="Brax physics backend")
+    p.add_argument("--backend", default="mjx", choices=list(nj.envs.BRAX_BACKENDS), help=BACKEND_HELP)
     p.add_argument("--eval-env", default=None,
                    help="environment to evaluate a dataset file's policy in (default: the one the file records)")
     p.add_argument("--hidden", type=positive_int, nargs="+", default=[256, 256],
@@ -298,6 +302,9 @@ def load_dataset(args, several: bool = False):
     --num-demos, the demos are a list with one dataset per number (`member_names` names them)."""
     ds_all, env_name = resolve_dataset(args)
     env = nj.envs.make_env(env_name, args.backend)
+    if args.backend == "mujoco" and env_name in nj.envs.BRAX_ENVS and jax.default_backend() != "cpu":
+        print(f"warning: --backend=mujoco steps the physics on the host, so on this {jax.default_backend()} "
+              "every step copies the states off the device and back; --backend=mjx keeps them there", file=sys.stderr)
     nj.data.validate(ds_all, env.observation_size, env.action_size, name=os.path.basename(args.env))
     if args.num_seeds < 1:
         raise nj.ConfigError(f"num_seeds: expected a positive integer, found {args.num_seeds}. Fix: pass --num-seeds >= 1")

@@ -23,7 +23,7 @@ from typing import Callable, NamedTuple
 import jax
 
 from experiments.argtypes import nonnegative_int, positive_int
-from experiments.common import device_kind
+from experiments.common import BACKEND_HELP, device_kind
 from nail_jax import data, envs, experts
 from nail_jax.errors import NailError
 
@@ -40,7 +40,7 @@ def main(argv=None) -> int:
     p.add_argument("--deterministic", action="store_true", help="record the noiseless expert")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="PRNG seed")
     p.add_argument("--output", default=None, help="output .npz (default: the bundled package data path)")
-    p.add_argument("--backend", default="mjx", help="Brax physics backend")
+    p.add_argument("--backend", default="mjx", choices=list(envs.BRAX_BACKENDS), help=BACKEND_HELP)
     p.add_argument("--trainer", choices=["sac", "ppo"], default=None,
                    help="train an expert first: sac (sample-efficient, CPU) or ppo (thousands of envs, GPU)")
     p.add_argument("--env-steps", type=positive_int, default=1_000_000, help="training environment steps")

@@ -17,7 +17,8 @@ from nail_jax.errors import ConfigError, describe
 
 Array = jax.Array
 BRAX_ENVS = ("ant", "hopper", "walker2d", "halfcheetah")
-BRAX_BACKENDS = ("mjx", "generalized", "positional", "spring")
+# "mujoco": MuJoCo's C engine on the host in place of MJX, for CPU runs (nail_jax.envs.host_physics)
+BRAX_BACKENDS = ("mjx", "mujoco", "generalized", "positional", "spring")
 ENV_NAMES = BRAX_ENVS + ("pointmass",)
 
 
@@ -74,7 +75,8 @@ def default_episode_length(name: str) -> int:
 
 
 def make_env(name: str, backend: str = "mjx"):
-    """The environment `name` (one of ENV_NAMES); Brax ones on `backend` (MJX by default)."""
+    """The environment `name` (one of ENV_NAMES); Brax ones on `backend` (MJX by default; "mujoco" is the
+    same task with its physics on MuJoCo's C engine on the host, many times faster on a CPU)."""
     if name == "pointmass":
         return PointMass()
     if name not in BRAX_ENVS:
@@ -84,6 +86,10 @@ def make_env(name: str, backend: str = "mjx"):
         raise ConfigError(describe("backend", f"one of {list(BRAX_BACKENDS)}", repr(backend), "use --backend=mjx"))
     from brax import envs as brax_envs  # imported lazily: Brax takes seconds to import
 
+    if backend == "mujoco":
+        from nail_jax.envs.host_physics import host_physics
+
+        return _with_shape_inferred_obs_size(host_physics(brax_envs.get_environment(name, backend="mjx")))
     return _with_shape_inferred_obs_size(brax_envs.get_environment(name, backend=backend))
 
 
