@@ -177,7 +177,7 @@ def test_iqm_and_bootstrap():
 
 @pytest.mark.slow
 def test_brax_gymnasium_adapter_and_headless_render(tmp_path, capsys):
-    env = JaxEnv("hopper", episode_length=50)
+    env = JaxEnv("hopper", backend="mujoco", episode_length=50)  # the adapter is backend-agnostic; compiles in seconds
     check_env(env, skip_render_check=True)
     try:
         import mujoco
