@@ -82,8 +82,9 @@ class _Engine:
 
     def run(self, q, qd, warm, ctrl, step: bool):
         """From states q [..., nq], qd [..., nv], warm [..., nv] and controls ctrl [..., nu]: with `step`,
-        n_frames steps at constant control, else only the forward pass (positions unchanged). Returns
-        (q, qd, warm, xpos [..., nbody - 1, 3], xquat [..., nbody - 1, 4]) in float32."""
+        n_frames steps at constant control, else only the forward pass of the given state (quaternions
+        normalised, as MJX's init returns them). Returns (q, qd, warm, xpos [..., nbody - 1, 3],
+        xquat [..., nbody - 1, 4]) in float32."""
         import mujoco
 
         lead = q.shape[:-1]
@@ -99,7 +100,7 @@ class _Engine:
                 if step:
                     d.ctrl[:] = ctrl[b]
                     mujoco.mj_step(m, d, self.n_frames)
-                else:  # as MJX's init, which returns free and ball joints' quaternions normalised
+                else:
                     mujoco.mj_normalizeQuat(m, d.qpos)
                     mujoco.mj_forward(m, d)
                 for o, v in zip(out, (d.qpos, d.qvel, d.qacc_warmstart, d.xpos[1:], d.xquat[1:])):
@@ -141,6 +142,7 @@ def host_physics(brax_env, threads: int | None = None):
             continue  # keep the model's value: float64 where Brax's System holds it in float32
         setattr(model.opt, name, value.item() if value.ndim == 0 else value)
     n_frames = int(round(float(brax_env.dt) / float(system.opt.timestep)))
+    assert math.isclose(n_frames * float(system.opt.timestep), float(brax_env.dt), rel_tol=1e-5)
     engine = _Engine(model, n_frames, threads or min(8, os.cpu_count() or 1))
     nu, nv = model.nu, model.nv
 
@@ -156,5 +158,4 @@ def host_physics(brax_env, threads: int | None = None):
     env = copy.copy(brax_env)
     env.pipeline_init, env.pipeline_step = pipeline_init, pipeline_step
     env.host_physics_model = model  # the MjModel the C engine steps, Brax's MJX solver options on it
-    assert math.isclose(n_frames * float(system.opt.timestep), float(brax_env.dt), rel_tol=1e-5)
     return env
