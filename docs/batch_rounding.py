@@ -22,7 +22,7 @@ def main(path: str = EXPERT) -> None:
     rollouts = make_rollouts(envs.make_env("halfcheetah"), net)
     keys = jax.random.split(jax.random.key(3), 5)
     for n in (5, 80):
-        reward = list(rollouts(policy, jax.numpy.concatenate([keys] * (n // 5))))[1][:5]
+        reward = rollouts(policy, jax.numpy.concatenate([keys] * (n // 5))).reward[:5]
         print(f"{path}, batch of {n}: returns " + ", ".join(f"{r:.1f}" for r in reward.sum(1)), flush=True)
 
 

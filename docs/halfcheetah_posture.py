@@ -14,6 +14,7 @@ import csv
 import glob
 import os
 import sys
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -31,9 +32,19 @@ def policy_file(path: str):
     return network, tuple(policy)
 
 
+class Episodes(NamedTuple):
+    """E episodes of T steps: observations [E, T, S], actions [E, T, A], next observations [E, T, S], rewards
+    [E, T] and the torso's x after each step [E, T]."""
+    obs: np.ndarray
+    action: np.ndarray
+    next_obs: np.ndarray
+    reward: np.ndarray
+    x: np.ndarray
+
+
 def make_rollouts(env, net):
-    """`rollouts((params, obs_mean, obs_std), keys [E])`: observations [E, T, S], rewards [E, T] and torso x
-    [E, T] of E stochastic episodes, one per key; compiled once for every policy of the same network."""
+    """`rollouts((params, obs_mean, obs_std), keys [E])`: the `Episodes` of E stochastic episodes, one per
+    key; compiled once for every policy of the same network."""
 
     def episode(policy, key):
         params, obs_mean, obs_std = policy
@@ -41,13 +52,14 @@ def make_rollouts(env, net):
 
         def body(state, k):
             mean, log_std = net.apply(params, (state.obs - obs_mean) / obs_std)
-            nxt = env.step(state, distributions.sample(k, mean, log_std)[0])
-            return nxt, (state.obs, nxt.reward, nxt.pipeline_state.q[0])
+            action = distributions.sample(k, mean, log_std)[0]
+            nxt = env.step(state, action)
+            return nxt, (state.obs, action, nxt.obs, nxt.reward, nxt.pipeline_state.q[0])
 
         return jax.lax.scan(body, env.reset(k_reset), jax.random.split(k_act, STEPS))[1]
 
     run = jax.jit(jax.vmap(episode, in_axes=(None, 0)))
-    return lambda policy, keys: map(np.asarray, run(policy, keys))
+    return lambda policy, keys: Episodes(*map(np.asarray, run(policy, keys)))
 
 
 def _fmt(values) -> str:
@@ -55,9 +67,9 @@ def _fmt(values) -> str:
 
 
 def describe(rollouts, policy) -> str:
-    obs, reward, x = rollouts(policy, jax.random.split(jax.random.key(0), EPISODES))
-    pitch = obs[:, :, 1]
-    return (f"returns {_fmt(reward.sum(1))}, final x {_fmt(x[:, -1])}, mean pitch {pitch.mean():.2f}, "
+    ep = rollouts(policy, jax.random.split(jax.random.key(0), EPISODES))
+    pitch = ep.obs[:, :, 1]
+    return (f"returns {_fmt(ep.reward.sum(1))}, final x {_fmt(ep.x[:, -1])}, mean pitch {pitch.mean():.2f}, "
             f"upside down {np.mean(np.abs(pitch) > np.pi / 2):.3f}")
 
 
