@@ -28,6 +28,7 @@ from experiments.argtypes import nonnegative_int, positive_int
 from nail_jax import io as nio
 from nail_jax.errors import NailError
 from nail_jax.stats import mean_ci95, normalized_score
+from nail_jax.versions import library_versions, pin_command, version_changes
 
 PAPER = {
     "onail": dict(iterations=100, eval_every=1),
@@ -259,18 +260,45 @@ def run(algorithm: str, doc: str, argv=None, parser=None, setup=None) -> int:
         return 2
 
 
-def resume_argv(run_dir: str, algorithm: str) -> list[str]:
-    """The flags a run was started with, read from its config.json, pointed at the same folder."""
+def read_run_config(run_dir: str) -> dict:
+    """A started run's config.json (flags, train config, library versions)."""
     path = os.path.join(run_dir, "config.json")
     if not os.path.exists(path):
         raise NailError(f"--resume: expected {path!r}, found no such file. Fix: pass the folder of a started run.")
     with open(path) as f:
-        cfg = json.load(f)
+        return json.load(f)
+
+
+def resume_argv(run_dir: str, algorithm: str) -> list[str]:
+    """The flags a run was started with, read from its config.json, pointed at the same folder."""
+    cfg = read_run_config(run_dir)
     if cfg.get("algorithm") != algorithm:
         raise NailError(f"--resume: expected a {algorithm} run, found a {cfg.get('algorithm')!r} run in {run_dir!r}. "
                         f"Fix: use python -m experiments.{cfg.get('algorithm')} --resume {run_dir}")
     argv = [a for a in cfg["argv"] if not a.startswith("--output-dir") and a != "--overwrite"]
     return argv + [f"--output-dir={run_dir}"]
+
+
+def load_resume_checkpoint(load, path: str, carry_shape, recorded_versions: dict | None, warn: bool = True):
+    """`load(path, carry_shape)` -> (carry, extra) for a resume, told apart by the libraries the run started
+    with (config.json's "versions"): where a checkpoint does not fit and a library changed since, the error
+    names the change and the pins that restore it (MJX 4.2, say, adds arrays to the environment state that
+    4.1 wrote without); where it fits but a library changed, a warning (`warn`) says the rest may differ."""
+    changes = version_changes(recorded_versions)
+    try:
+        carry, extra = load(path, carry_shape)
+    except (NailError, ValueError):
+        if not changes:
+            raise
+        pins = pin_command(recorded_versions, changes)
+        raise NailError(f"checkpoint: {path!r} does not fit this installation: the run was started with other "
+                        f"library versions ({'; '.join(changes)}), which change the layout of the training state "
+                        f"it holds. Fix: {pins + ', then resume again' if pins else 'reinstall the versions above'}"
+                        ", or start the run afresh with --overwrite.") from None
+    if changes and warn:
+        print(f"warning: resuming on other library versions than the run started with ({'; '.join(changes)}); "
+              "the checkpoint fits, but the rest of the run may differ from an uninterrupted one", file=sys.stderr)
+    return carry, extra
 
 
 class _StopFlag:
@@ -461,13 +489,19 @@ def drive(algorithm: str, args, argv, setup) -> int:
         "algorithm": algorithm, "env": env_name, "dataset": args.env, "num_seeds": args.num_seeds,
         "num_demos": [d.num_trajectories for d in members] if len(members) > 1 else ds.num_trajectories,
         "seed": args.seed, "backend": args.backend, "device": device, "num_devices": n_dev,
-        "command": command, "argv": argv, "train_config": exp.train_config}
+        "command": command, "argv": argv, "train_config": exp.train_config, "versions": library_versions()}
     if not args.resume:
         nio.atomic_write_json(os.path.join(out, "config.json"), run_config)
     print(f"{algorithm} on {env_name}: " + ", ".join(f"{d.num_trajectories} demos ({len(d)} transitions)"
                                                      for d in members) +
           f"; {args.num_seeds} seeds{' each' if len(members) > 1 else ''}, device {device}" +
           (f" (seeds sharded over {n_dev} devices)" if n_dev > 1 else ""))
+    recorded_versions = read_run_config(out).get("versions") if args.resume else None
+    if version_changes(recorded_versions) and not orbax_ckpt:
+        # Where a library changed since the run started, find out whether its checkpoint still fits from the
+        # traced shapes alone, before minutes of compiling that an unfitting checkpoint would waste.
+        shape = jax.eval_shape(jax.vmap(program.init, in_axes=(0, data_axis(program))), keys, data)[0]
+        load_resume_checkpoint(checkpoint.load, ckpt_path, shape, recorded_versions, warn=False)
 
     compiled = compile_program(program, keys, data, mesh)
     init_c, chunk_c, carry_shape, compile_s = compiled.init, compiled.chunk, compiled.carry_shape, compiled.total_s
@@ -498,7 +532,8 @@ def drive(algorithm: str, args, argv, setup) -> int:
                 checkpoint.save(snap_path(i), snap)
     t0 = time.perf_counter()
     if args.resume:
-        carry, extra = (checkpoint.load_orbax if orbax_ckpt else checkpoint.load)(ckpt_path, carry_shape)
+        carry, extra = load_resume_checkpoint(checkpoint.load_orbax if orbax_ckpt else checkpoint.load, ckpt_path,
+                                              carry_shape, recorded_versions)
         carry = sh.shard_seeds(carry, mesh)
         history = [exp.metrics_cls(**{k: np.asarray(v) for k, v in h.items()}) for h in extra["history"]]
         done, prior_wall = int(extra["chunks_done"]), float(extra["wall_time_s"])

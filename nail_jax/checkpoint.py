@@ -38,9 +38,10 @@ def load(path: str, template: Any) -> tuple[Any, dict]:
     leaves_t, treedef = jax.tree.flatten(template)
     if payload["num_leaves"] != len(leaves_t):
         raise NailError(f"checkpoint: expected {len(leaves_t)} arrays for this configuration, found "
-                        f"{payload['num_leaves']}: it was written by another configuration or another version of "
-                        f"nail_jax. Fix: resume with the flags and the nail_jax version that wrote it, or start "
-                        f"the run afresh with --overwrite.")
+                        f"{payload['num_leaves']}: it was written by another configuration, another version of "
+                        f"nail_jax or of a library whose state it holds (MJX's, say). Fix: resume with the flags "
+                        f"and versions that wrote it (a run's config.json records both), or start the run afresh "
+                        f"with --overwrite.")
     leaves = []
     for i, t in enumerate(leaves_t):
         x = payload["leaves"][str(i)]

@@ -2,6 +2,7 @@
 run; SIGTERM checkpoints and exits cleanly; outputs are never half-written."""
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -12,9 +13,10 @@ import numpy as np
 import pytest
 from flax import serialization
 
-from experiments.common import run
+from experiments.common import load_resume_checkpoint, run
 from nail_jax import checkpoint
 from nail_jax.errors import NailError
+from nail_jax.versions import library_versions
 
 ARGS = ["--env=pointmass", "--num-seeds=2", "--num-demos=4", "--iterations=12", "--eval-every=1",
         "--eval-episodes=2", "--episode-length=20", "--hidden", "16", "16", "--batch-size=16",
@@ -123,10 +125,47 @@ def test_checkpoint_errors(tmp_path):
         checkpoint.load(str(tmp_path / "t.msgpack"), {"w": jnp.ones(3)})
     with pytest.raises(NailError, match="expected shape"):
         checkpoint.load(str(tmp_path / "c.msgpack"), {"w": jnp.ones(4)})
-    with pytest.raises(NailError, match="expected 2 arrays .* found 1: it was written by another configuration or "
+    with pytest.raises(NailError, match="expected 2 arrays .* found 1: it was written by another configuration, "
                                         "another version of nail_jax"):  # e.g. a carry that gained a field
         checkpoint.load(str(tmp_path / "c.msgpack"), {"w": jnp.ones(3), "diverged_at": jnp.zeros(())})
     assert run("onail", "", ["--resume", str(tmp_path / "nowhere")]) == 2
+
+
+def test_resume_names_the_library_versions_that_changed(tmp_path, reference, capsys):
+    """A run records its library versions; a resume whose checkpoint no longer fits names the library that
+    changed since and the pin that restores it (MJX 4.2 added arrays to the environment state that 4.1's
+    checkpoints lack); one that still fits warns that the rest may differ."""
+    import jax.numpy as jnp
+
+    assert json.loads((reference / "config.json").read_text())["versions"] == library_versions()
+    path = str(tmp_path / "c.msgpack")
+    checkpoint.save(path, {"w": jnp.ones(3)})
+    recorded = dict(library_versions(), **{"mujoco-mjx": "0.0.1"})
+    grown = {"w": jnp.ones(3), "mjx_field": jnp.zeros(())}
+    with pytest.raises(NailError, match=r"started with other library versions \(mujoco-mjx 0\.0\.1 -> .*Fix: pip "
+                                        r"install mujoco-mjx==0\.0\.1, then resume again, or start the run afresh"):
+        load_resume_checkpoint(checkpoint.load, path, grown, recorded)
+    with pytest.raises(NailError, match="another configuration"):  # nothing recorded (an older run): as before
+        load_resume_checkpoint(checkpoint.load, path, grown, None)
+    capsys.readouterr()
+    carry, _ = load_resume_checkpoint(checkpoint.load, path, {"w": jnp.ones(3)}, recorded)
+    np.testing.assert_array_equal(carry["w"], np.ones(3))
+    assert "warning: resuming on other library versions than the run started with (mujoco-mjx 0.0.1 ->" in \
+        capsys.readouterr().err
+    load_resume_checkpoint(checkpoint.load, path, {"w": jnp.ones(3)}, library_versions())
+    assert capsys.readouterr().err == ""
+
+    # Through the CLI: a checkpoint that fits resumes with one warning; one that does not fails before compiling.
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference, run_dir)
+    cfg = json.loads((run_dir / "config.json").read_text())
+    (run_dir / "config.json").write_text(json.dumps(dict(cfg, versions=recorded)))
+    assert run("onail", "", ["--resume", str(run_dir)]) == 0
+    assert capsys.readouterr().err.count("warning: resuming on other library versions") == 1
+    checkpoint.save(str(run_dir / "checkpoint.msgpack"), {"w": jnp.ones(3)})
+    assert run("onail", "", ["--resume", str(run_dir)]) == 2
+    out, err = capsys.readouterr()
+    assert "mujoco-mjx 0.0.1 ->" in err and "compiled in" not in out, (out, err)
 
 
 def test_interrupted_online_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
