@@ -7,8 +7,9 @@ snapshot pi~ of seed 0 from CHECKPOINT (that run's checkpoint.msgpack as it was 
 point, e.g. copied while the run went on), and prints NAIL's reward per step, r_lb = log q/p~ + log pi~(a|s)
 (Eq. lower_bound_reward; log q/p~ the discriminator's logit), with its two terms, on the demonstrations and on
 four stochastic episodes of each POLICY (a policy file such as eval_policies/NNNNN.msgpack), split into upright
-steps and upside-down ones (|torso pitch| > pi/2). README's "How the drops look" asks whether the policy flips
-because the reward it is trained on rates the flipped states highest.
+steps and upside-down ones (|torso pitch| > pi/2): does the policy flip because the reward it is trained on
+rates the flipped states above its own? README's "Without the two flipped demonstrations" has the answer for
+one seed (CPU, about 2 minutes a call).
 """
 import json
 import os
