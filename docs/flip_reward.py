@@ -11,8 +11,6 @@ steps and upside-down ones (|torso pitch| > pi/2): does the policy flip because 
 rates the flipped states above its own? README's "Without the two flipped demonstrations" has the answer for
 one seed (CPU, about 2 minutes a call).
 """
-import json
-import os
 import sys
 
 import jax
@@ -28,16 +26,11 @@ from nail_jax.online.reward_models import Samples
 def learned_reward(run_dir: str, ckpt: str):
     """(env, `terms(samples) -> (log q/p~, log pi~)` of seed 0 in `ckpt`, the env step it was written at,
     the demonstrations as Samples)."""
-    with open(os.path.join(run_dir, "config.json")) as f:
-        cfg = json.load(f)
-    if cfg.get("algorithm") != "nail":
-        raise SystemExit(f"{run_dir}: a NAIL run is needed, found {cfg.get('algorithm')!r}")
-    args = online_common.build_parser("nail", "").parse_args(cfg["argv"])
+    args = online_common.build_parser("nail", "").parse_args(common.resume_argv(run_dir, "nail"))
     exp = online_common.setup("nail", args)
     program = exp.program
     _, keys, data = common.seed_inputs(args, program)
-    shape = jax.eval_shape(jax.vmap(program.init, in_axes=(0, common.data_axis(program))), keys, data)[0]
-    carry, extra = checkpoint.load(ckpt, shape)
+    carry, extra = checkpoint.load(ckpt, common.carry_shape_of(program, keys, data))
     disc, pi_tilde = (jax.tree.map(lambda x: x[0], t) for t in (carry.disc_params, carry.pi_tilde_params))
     rm = program.reward_model
     terms = jax.jit(lambda b: (rm.reward(disc, b, pi_tilde), rm.log_prior(pi_tilde, b.obs, b.action)))

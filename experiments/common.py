@@ -28,7 +28,7 @@ from experiments.argtypes import nonnegative_int, positive_int
 from nail_jax import io as nio
 from nail_jax.errors import NailError
 from nail_jax.stats import mean_ci95, normalized_score
-from nail_jax.versions import library_versions, pin_command, version_changes
+from nail_jax.versions import describe_changes, library_versions, pin_command, version_changes
 
 PAPER = {
     "onail": dict(iterations=100, eval_every=1),
@@ -290,14 +290,15 @@ def load_resume_checkpoint(load, path: str, carry_shape, recorded_versions: dict
     except (NailError, ValueError):
         if not changes:
             raise
-        pins = pin_command(recorded_versions, changes)
+        fix = pin_command(changes)
+        fix = fix + ", then resume again" if fix else "reinstall the versions above"
         raise NailError(f"checkpoint: {path!r} does not fit this installation: the run was started with other "
-                        f"library versions ({'; '.join(changes)}), which change the layout of the training state "
-                        f"it holds. Fix: {pins + ', then resume again' if pins else 'reinstall the versions above'}"
-                        ", or start the run afresh with --overwrite.") from None
+                        f"library versions ({describe_changes(changes)}), which change the layout of the training "
+                        f"state it holds. Fix: {fix}, or start the run afresh with --overwrite.") from None
     if changes and warn:
-        print(f"warning: resuming on other library versions than the run started with ({'; '.join(changes)}); "
-              "the checkpoint fits, but the rest of the run may differ from an uninterrupted one", file=sys.stderr)
+        print(f"warning: resuming on other library versions than the run started with "
+              f"({describe_changes(changes)}); the checkpoint fits, but the rest of the run may differ from an "
+              "uninterrupted one", file=sys.stderr)
     return carry, extra
 
 
@@ -430,6 +431,12 @@ def seed_inputs(args, program):
     return mesh, sh.shard_seeds(jax.numpy.concatenate([keys] * G), mesh), sh.shard_seeds(rows, mesh)
 
 
+def carry_shape_of(program, keys, data):
+    """The ShapeDtypeStructs of `jax.vmap(program.init)(keys, data)`'s carry (seeds first), from tracing
+    alone: the template a checkpoint is read into."""
+    return jax.eval_shape(jax.vmap(program.init, in_axes=(0, data_axis(program))), keys, data)[0]
+
+
 def compile_program(program, keys, data, mesh, concurrent: bool = False) -> CompiledProgram:
     """Compile `jax.vmap(program.init)` and `jax.vmap(program.chunk)` (state donated) ahead of time, with
     every output split over `mesh` along its leading seed axis (the data vmapped along `data_axis`).
@@ -451,7 +458,7 @@ def compile_program(program, keys, data, mesh, concurrent: bool = False) -> Comp
     chunk_fn = jax.jit(jax.vmap(program.chunk, in_axes=axes), donate_argnums=0, out_shardings=seed_sharding)
     t0 = time.perf_counter()
     carry_shape = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=seed_sharding),
-                               jax.eval_shape(init_fn, keys, data)[0])
+                               jax.eval_shape(init_fn, keys, data)[0])  # init_fn's trace, reused by lower
     lowered = [init_fn.lower(keys, data), chunk_fn.lower(carry_shape, data)]
     lower_s = time.perf_counter() - t0
     if concurrent:
@@ -500,8 +507,8 @@ def drive(algorithm: str, args, argv, setup) -> int:
     if version_changes(recorded_versions) and not orbax_ckpt:
         # Where a library changed since the run started, find out whether its checkpoint still fits from the
         # traced shapes alone, before minutes of compiling that an unfitting checkpoint would waste.
-        shape = jax.eval_shape(jax.vmap(program.init, in_axes=(0, data_axis(program))), keys, data)[0]
-        load_resume_checkpoint(checkpoint.load, ckpt_path, shape, recorded_versions, warn=False)
+        load_resume_checkpoint(checkpoint.load, ckpt_path, carry_shape_of(program, keys, data), recorded_versions,
+                               warn=False)
 
     compiled = compile_program(program, keys, data, mesh)
     init_c, chunk_c, carry_shape, compile_s = compiled.init, compiled.chunk, compiled.carry_shape, compiled.total_s

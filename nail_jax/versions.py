@@ -26,18 +26,24 @@ def library_versions() -> dict[str, str | None]:
     return out
 
 
-def version_changes(recorded: dict | None, installed: dict | None = None) -> list[str]:
-    """The libraries whose installed version differs from `recorded` (a run's config.json "versions"), as
-    lines "mujoco-mjx 4.1.0 -> 4.2.0"; [] when nothing was recorded (runs from before versions were kept)."""
+def version_changes(recorded: dict | None, installed: dict | None = None) -> dict[str, tuple]:
+    """{library: (recorded version, installed version)} for the libraries whose installed version differs
+    from `recorded` (a run's config.json "versions"); {} when nothing was recorded (runs from before
+    versions were kept)."""
     if not recorded:
-        return []
+        return {}
     installed = library_versions() if installed is None else installed
-    return [f"{name} {recorded[name]} -> {installed.get(name)}" for name in sorted(recorded)
-            if recorded[name] != installed.get(name)]
+    return {name: (recorded[name], installed.get(name)) for name in sorted(recorded)
+            if recorded[name] != installed.get(name)}
 
 
-def pin_command(recorded: dict, changes: list[str]) -> str:
-    """`pip install name==version ...` that restores the recorded versions of the changed libraries."""
-    names = [c.split(" ", 1)[0] for c in changes]
-    pins = [f"{n}=={recorded[n]}" for n in names if n != "nail_jax" and recorded.get(n)]
+def describe_changes(changes: dict[str, tuple]) -> str:
+    """"mujoco 4.1.0 -> 4.2.0; mujoco-mjx 4.1.0 -> 4.2.0" for `version_changes`' result."""
+    return "; ".join(f"{name} {old} -> {new}" for name, (old, new) in changes.items())
+
+
+def pin_command(changes: dict[str, tuple]) -> str:
+    """`pip install name==version ...` that restores the recorded versions of the changed libraries ("" when
+    none can be pinned: nail_jax itself, or a library the run did not have)."""
+    pins = [f"{name}=={old}" for name, (old, _) in changes.items() if name != "nail_jax" and old]
     return "pip install " + " ".join(pins) if pins else ""
