@@ -1,5 +1,6 @@
-"""The Brax (MJX) path on the CPU: demonstrations with terminations, and a tiny make_train whose
-evaluation rolls out in the Brax environment. Slow (Brax compiles for tens of seconds), still run in CI."""
+"""The Brax path on the CPU: demonstrations with terminations (collected on MuJoCo's C engine, which steps the
+same Brax task and compiles in seconds; test_host_physics checks it against MJX), and a tiny make_train whose
+evaluation rolls out in the MJX environment. Slow (MJX compiles for tens of seconds), still run in CI."""
 import jax
 import numpy as np
 import pytest
@@ -11,10 +12,10 @@ from tests.helpers import jit_long_run
 
 @pytest.mark.slow
 def test_brax_hopper_demos_and_onail_evaluation():
-    env = nj.envs.make_env("hopper", "mjx")
-    assert (env.observation_size, env.action_size) == (11, 3)
+    host, env = nj.envs.make_env("hopper", "mujoco"), nj.envs.make_env("hopper", "mjx")
+    assert (env.observation_size, env.action_size) == (host.observation_size, host.action_size) == (11, 3)
     act = lambda obs, k: jax.random.uniform(k, (env.action_size,), minval=-1.0, maxval=1.0)
-    ds = experts.collect_demonstrations(env, act, jax.random.key(0), 4, 40, {"env": "hopper", "backend": "mjx"})
+    ds = experts.collect_demonstrations(host, act, jax.random.key(0), 4, 40, {"env": "hopper", "backend": "mujoco"})
     t = ds.transitions
     # a random hopper falls: episodes end by termination, which stays apart from truncation
     assert t.terminated.sum() >= 1 and not (t.terminated & t.truncated).any()

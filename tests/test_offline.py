@@ -27,32 +27,6 @@ def _leaves_equal(a, b):
     return all(bool(jnp.array_equal(x, y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
 
-def test_readme_snippet():
-    from nail_jax import Batch, make_update_fn
-
-    init, update = make_update_fn("onail", obs_dim=11, act_dim=3, hidden=(32, 32), critic_steps=2, actor_steps=3)
-    state = init(jax.random.key(0))
-    batch = _batch(jax.random.key(2))
-    assert isinstance(batch, Batch)
-    state, metrics = jax.jit(update)(state, batch, jax.random.key(1))
-    assert int(state.step) == 1 and np.isfinite(metrics["loss"])
-    key = jax.random.key(3)
-    states = jax.vmap(init)(jax.random.split(key, 8))
-    batches = jax.vmap(_batch)(jax.random.split(jax.random.key(4), 8))
-    states, metrics = jax.jit(jax.vmap(update))(states, batches, jax.random.split(key, 8))
-    assert metrics["loss"].shape == (8,)
-    # the policy is exposed with pure apply / act functions
-    alg = update.algorithm
-    mean, log_std = alg.policy_apply(state.policy_params, batch.obs)
-    assert mean.shape == (8, 3)
-    a = alg.act(state.policy_params, batch.obs, jax.random.key(0))
-    assert a.shape == (8, 3) and jnp.all(jnp.abs(a) <= 1)
-    # and on the state itself, as flax's TrainState carries apply_fn
-    np.testing.assert_allclose(state.policy_apply(state.policy_params, batch.obs)[0], mean)
-    np.testing.assert_allclose(state.act(batch.obs, deterministic=True), jnp.tanh(mean), rtol=1e-6)
-    assert state.act(batch.obs, jax.random.key(0)).shape == (8, 3)
-
-
 SNIPPET = """
 import jax, jax.numpy as jnp
 from nail_jax import make_update_fn, Batch
@@ -70,15 +44,32 @@ states, metrics = jax.jit(jax.vmap(update))(states, batches, keys)
 print("ok", metrics["loss"].shape)
 """
 
+# What README says of the state and of `update` after the snippet: one update is one step; the state carries
+# the policy with pure apply / act functions (as flax's TrainState carries apply_fn); the algorithm's own.
+STATE_CHECKS = """
+import numpy as np
+assert int(state.step) == 1 and states.step.shape == (8,) and np.all(np.isfinite(metrics["loss"]))
+alg = update.algorithm
+mean, log_std = alg.policy_apply(state.policy_params, batch.obs)
+assert mean.shape == log_std.shape == (16, 3)
+a = alg.act(state.policy_params, batch.obs, jax.random.key(0))
+assert a.shape == (16, 3) and jnp.all(jnp.abs(a) <= 1)
+np.testing.assert_allclose(state.policy_apply(state.policy_params, batch.obs)[0], mean)
+np.testing.assert_allclose(state.act(batch.obs, deterministic=True), jnp.tanh(mean), rtol=1e-6)
+assert state.act(batch.obs, jax.random.key(0)).shape == (16, 3)
+print("state ok")
+"""
+
 
 def test_readme_snippet_runs_outside_the_repository(tmp_path):
     import subprocess
     import sys
 
     env = {k: v for k, v in __import__("os").environ.items() if k != "PYTHONPATH"}
-    out = subprocess.run([sys.executable, "-c", SNIPPET], cwd=tmp_path, env=env, capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-c", SNIPPET + STATE_CHECKS], cwd=tmp_path, env=env, capture_output=True,
+                         text=True)
     assert out.returncode == 0, out.stderr
-    assert "ok (8,)" in out.stdout
+    assert "ok (8,)" in out.stdout and "state ok" in out.stdout
 
 
 def test_onail_schedule_pi_tilde_and_frozen_networks():
@@ -400,8 +391,9 @@ def test_pi_tilde_tables_give_the_steps_that_recompute_pi_tilde():
     opt_states = lambda s: [x for x in jax.tree.leaves((s.policy_opt_state, s.critic_opt_state))
                             if jnp.issubdtype(x.dtype, jnp.floating)]  # (not Adam's step count)
     for phase in alg.phases:
-        fresh, m_fresh = phase.step(state, sample_batch(d, key, 8), key)
-        cached, m_cached = phase.step(state, sample_batch(d, key, 8, tables), key)
+        step = jax.jit(phase.step)  # (eagerly, each of the step's hundreds of ops would compile on its own)
+        fresh, m_fresh = step(state, sample_batch(d, key, 8), key)
+        cached, m_cached = step(state, sample_batch(d, key, 8, tables), key)
         np.testing.assert_allclose(m_cached["loss"], m_fresh["loss"], rtol=1e-5)
         # The same gradients: Adam's first moments after one step are (1 - beta1) g. (Not the parameters:
         # Adam's first step is lr * g / (|g| + eps), so a gradient at rounding level, such as that of the critic's

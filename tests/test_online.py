@@ -80,7 +80,8 @@ def _assert_learns(m, demos):
     score = nj.stats.normalized_score(np.asarray(m.stochastic_return), expert, random_)  # [seeds, evals]
     assert np.all(np.isfinite(score))
     assert np.all(score[:, -1] > score[:, 0] + 0.5), score
-    assert score[:, -1].mean() > 0.4, score  # random = 0, expert = 1; the first evaluation is about -2
+    assert score[:, -1].mean() > 0.4, score  # random = 0, expert = 1
+    assert np.all(score[:, 0] < 0.3), score  # no BC warm start: the first evaluation is about -2
     before, after = np.asarray(m.disc_loss_before)[:, 1:], np.asarray(m.disc_loss_after)[:, 1:]
     assert np.all(np.isfinite(after))
     assert np.mean(after) < np.mean(before), (before, after)  # each iteration's steps lower its objective
@@ -202,17 +203,14 @@ def test_airl_needs_expert_actions(pointmass):
 
 def test_bc_warm_start_starts_near_the_expert(pointmass):
     """The first evaluation comes before any imitation step: with a BC warm start the policy already scores
-    close to the expert there (BC solves the point mass), without one near random; pi~ starts as that
-    policy. BC needs the expert's actions."""
+    close to the expert there (BC solves the point mass; without one it scores about -2, as the learning
+    tests assert of their first evaluation). BC needs the expert's actions."""
     env, demos = pointmass
-    cfg = tiny_config("nail", iterations=1, eval_every=1, policy_steps=1, disc_steps=1)
+    cfg = tiny_config("nail", iterations=1, eval_every=1, policy_steps=1, disc_steps=1, bc_steps=400, bc_lr=1e-3)
     expert, random_ = demos.metadata["expert_return_mean"], demos.metadata["random_return"]
-    scores = []
-    for bc_steps in (0, 400):
-        carry, m = jax.jit(online.make_train(dataclasses.replace(cfg, bc_steps=bc_steps, bc_lr=1e-3), env,
-                                             demos))(jax.random.key(0))
-        scores.append(float(nj.stats.normalized_score(np.asarray(m.stochastic_return)[0], expert, random_)))
-    assert scores[1] > 0.8 and scores[0] < 0.3, scores
+    carry, m = jax.jit(online.make_train(cfg, env, demos))(jax.random.key(0))
+    score = float(nj.stats.normalized_score(np.asarray(m.stochastic_return)[0], expert, random_))
+    assert score > 0.8, score
     demos = nj.Dataset(demos.transitions._replace(action=None), demos.metadata)
     with pytest.raises(nj.DatasetError):
         online.make_train(dataclasses.replace(cfg, observation="state", bc_steps=10), env, demos)

@@ -81,7 +81,10 @@ def test_resumed_ppo_state_owns_its_buffers():
                               reward_scale=1.0, eval_every=32, env_steps=64, trainer="ppo")
     tr = _ppo_trainer(args, nj.envs.make_env("hopper", "mjx"), 10)
     key = jax.random.key(0)
-    restored = tr.restore(jax.device_get(tr.saved(tr.init(key))), key)  # as from a checkpoint file: host arrays
+    # as `train_expert` resumes: the saved tree's structure from eval_shape, its values host arrays (as a
+    # checkpoint file gives them), so only the environments' reset is compiled
+    learner, _ = tr.saved(jax.eval_shape(tr.init, key))
+    restored = tr.restore((jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), learner), key), key)
     ptrs = [x.unsafe_buffer_pointer() for x in jax.tree.leaves(restored) if isinstance(x, jax.Array)]
     assert len(ptrs) > 20 and len(set(ptrs)) == len(ptrs)
 

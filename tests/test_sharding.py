@@ -1,5 +1,5 @@
-"""Seed-axis sharding over 4 simulated CPU devices equals the single-device run (a fresh process, since the
-device count is fixed when JAX starts)."""
+"""Seed-axis sharding over 4 simulated CPU devices equals the single-device run, in the library and through the
+CLI's --devices (one fresh process for both, since the device count is fixed when JAX starts)."""
 import json
 import os
 import subprocess
@@ -26,10 +26,21 @@ mesh = sh.seed_mesh(sh.choose_devices(4, 4))
 out = jax.jit(jax.vmap(train), out_shardings=sh.seed_sharding(mesh))(sh.shard_seeds(keys, mesh))
 n_dev = len(out[1].stochastic_return.sharding.device_set)
 s4, m4 = sh.to_host(out)
+# the CLI's --devices in the same process: 1 and 4 devices, and a count that does not divide the seeds
+from experiments.common import run
+args = ["--env=pointmass", "--num-seeds=4", "--num-demos=4", "--iterations=2", "--eval-episodes=2",
+        "--episode-length=20", "--hidden", "16", "16", "--batch-size=8", "--critic-steps=10",
+        "--actor-steps=20", "--bc-max-steps=100"]
+cli = {}
+for n in (1, 4, 3):
+    out_dir = f"{sys.argv[1]}/d{n}"
+    cli[n] = run("onail", "", [f"--devices={n}", f"--output-dir={out_dir}"] + args)
+    if cli[n] == 0:
+        cli[n] = json.load(open(f"{out_dir}/summary.json"))
 print(json.dumps({"n_dev": n_dev,
                   "max_abs_diff": float(np.max(np.abs(m4.stochastic_return - m1.stochastic_return))),
                   "param_diff": float(max(np.max(np.abs(a - b)) for a, b in zip(jax.tree.leaves(s4.policy_params), jax.tree.leaves(s1.policy_params)))),
-                  "default_devices": len(sh.choose_devices(10)), "finite": bool(np.all(np.isfinite(m4.stochastic_return)))}))
+                  "default_devices": len(sh.choose_devices(10)), "finite": bool(np.all(np.isfinite(m4.stochastic_return))), "cli": cli}))
 """
 
 
@@ -40,30 +51,16 @@ def _env():
     return env
 
 
-def test_sharded_seeds_equal_single_device():
-    out = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=_env())
+@pytest.mark.slow
+def test_sharded_seeds_and_the_devices_flag_equal_single_device(tmp_path):
+    out = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path)], capture_output=True, text=True, env=_env())
     assert out.returncode == 0, out.stderr[-3000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])
     assert r["n_dev"] == 4 and r["finite"]
     assert r["max_abs_diff"] < 1e-3 and r["param_diff"] < 1e-4, r
     assert r["default_devices"] == 2  # 10 seeds over 4 devices: the largest count that divides them
-
-
-@pytest.mark.slow
-def test_cli_devices_flag_matches_single_device(tmp_path):
-    args = ["--env=pointmass", "--num-seeds=4", "--num-demos=4", "--iterations=2", "--eval-episodes=2",
-            "--episode-length=20", "--hidden", "16", "16", "--batch-size=8", "--critic-steps=10",
-            "--actor-steps=20", "--bc-max-steps=100"]
-    results = {}
-    for n in (1, 4):
-        out = tmp_path / f"d{n}"
-        p = subprocess.run([sys.executable, "-m", "experiments.onail", f"--devices={n}", f"--output-dir={out}"] + args,
-                           capture_output=True, text=True, env=_env())
-        assert p.returncode == 0, p.stderr[-3000:]
-        results[n] = json.loads((out / "summary.json").read_text())
-    assert results[4]["device"].endswith("x4")
-    a, b = results[1]["per_seed_final_return"], results[4]["per_seed_final_return"]
+    one, four, three = (r["cli"][str(n)] for n in (1, 4, 3))
+    assert four["device"].endswith("x4")
+    a, b = one["per_seed_final_return"], four["per_seed_final_return"]
     assert max(abs(x - y) for x, y in zip(a, b)) < 1e-3
-    bad = subprocess.run([sys.executable, "-m", "experiments.onail", "--devices=3", f"--output-dir={tmp_path / 'x'}"]
-                         + args, capture_output=True, text=True, env=_env())
-    assert bad.returncode == 2 and "devices: expected a divisor of num_seeds=4" in bad.stderr
+    assert three == 2 and "devices: expected a divisor of num_seeds=4" in out.stderr
