@@ -26,7 +26,8 @@ from nail_jax.online.reward_models import Samples
 def learned_reward(run_dir: str, ckpt: str):
     """(env, `terms(samples) -> (log q/p~, log pi~)` of seed 0 in `ckpt`, the env step it was written at,
     the demonstrations as Samples)."""
-    args = online_common.build_parser("nail", "").parse_args(common.resume_argv(run_dir, "nail"))
+    parser = online_common.build_parser("nail", "")
+    args = parser.parse_args(common.resume_argv(run_dir, "nail", parser))
     exp = online_common.setup("nail", args)
     program = exp.program
     _, keys, data = common.seed_inputs(args, program)

@@ -249,7 +249,7 @@ def run(algorithm: str, doc: str, argv=None, parser=None, setup=None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.resume:
-            argv = resume_argv(args.resume, algorithm)
+            argv = resume_argv(args.resume, algorithm, parser)
             args = parser.parse_args(argv)
             args.resume = True
         elif args.env is None:
@@ -269,14 +269,35 @@ def read_run_config(run_dir: str) -> dict:
         return json.load(f)
 
 
-def resume_argv(run_dir: str, algorithm: str) -> list[str]:
-    """The flags a run was started with, read from its config.json, pointed at the same folder."""
+def resume_argv(run_dir: str, algorithm: str, parser: argparse.ArgumentParser) -> list[str]:
+    """The flags a run was started with, read from its config.json, pointed at the same folder (`parser`: the
+    CLI's, which tells the folder's flag and its value apart from the others however the run spelled them)."""
     cfg = read_run_config(run_dir)
     if cfg.get("algorithm") != algorithm:
         raise NailError(f"--resume: expected a {algorithm} run, found a {cfg.get('algorithm')!r} run in {run_dir!r}. "
                         f"Fix: use python -m experiments.{cfg.get('algorithm')} --resume {run_dir}")
-    argv = [a for a in cfg["argv"] if not a.startswith("--output-dir") and a != "--overwrite"]
-    return argv + [f"--output-dir={run_dir}"]
+    return without_options(cfg["argv"], parser, {"output_dir", "overwrite"}) + [f"--output-dir={run_dir}"]
+
+
+def without_options(argv: list[str], parser: argparse.ArgumentParser, dests: set[str]) -> list[str]:
+    """`argv` less the options of `parser` whose destinations are in `dests`, with their values, however they
+    were spelled: `--output-dir=D`, `--output-dir D`, or an abbreviation that argparse took (`--output D`)."""
+    options = parser._option_string_actions  # argparse has no public map from an option string to its action
+    out, skip_value = [], False
+    for token in argv:
+        if skip_value:
+            skip_value = False
+            continue
+        name = token.split("=", 1)[0]
+        actions = {id(a): a for s, a in options.items() if s == name}
+        if not actions and name.startswith("--"):  # an abbreviation: argparse accepted it, so it is unique
+            actions = {id(a): a for s, a in options.items() if s.startswith(name)}
+        action = next(iter(actions.values())) if len(actions) == 1 else None
+        if action is not None and action.dest in dests:
+            skip_value = "=" not in token and action.nargs != 0  # `--output-dir D`: D goes too
+            continue
+        out.append(token)
+    return out
 
 
 def load_resume_checkpoint(load, path: str, carry_shape, recorded_versions: dict | None, warn: bool = True):

@@ -59,6 +59,29 @@ def _same_results(a, b):
     assert (a / "policy.msgpack").read_bytes() == (b / "policy.msgpack").read_bytes()
 
 
+def test_resume_points_the_run_at_its_folder_however_the_folder_was_spelled(tmp_path):
+    """config.json keeps the flags as typed: `--output-dir D` (two tokens), `--output-dir=D`, or an
+    abbreviation argparse took (`--output D`, `--overw`). A resume drops them and their value, and only them
+    (`--seed 3` and a negative `--entropy-floor -6` stay), and points the run at the folder it resumes."""
+    from experiments.common import build_parser, resume_argv
+
+    run_dir = str(tmp_path)
+    rest = ["--env=pointmass", "--seed", "3", "--critic-steps=5"]
+    for spelled in (["--output-dir", "old"], ["--output-dir=old"], ["--output", "old", "--overw"],
+                    ["--overwrite", "--output-d=old"]):
+        argv = rest[:2] + spelled + rest[2:]
+        (tmp_path / "config.json").write_text(json.dumps({"algorithm": "onail", "argv": argv}))
+        parser = build_parser("onail", "")
+        resumed = resume_argv(run_dir, "onail", parser)
+        assert resumed == rest + [f"--output-dir={run_dir}"], (spelled, resumed)
+        assert parser.parse_args(resumed).output_dir == run_dir
+    from experiments.online_common import build_parser as online_parser
+
+    argv = ["--env=pointmass", "--entropy-floor", "-6", "--output-dir", "old"]
+    (tmp_path / "config.json").write_text(json.dumps({"algorithm": "nail", "argv": argv}))
+    assert resume_argv(run_dir, "nail", online_parser("nail", "")) == argv[:3] + [f"--output-dir={run_dir}"]
+
+
 @pytest.mark.slow
 def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, reference):
     out = tmp_path / "run"
