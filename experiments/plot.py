@@ -1,13 +1,15 @@
 """Learning curves and a final-score table across runs and algorithms.
 
     python -m experiments.plot runs/onail-hopper runs/valuedice-hopper runs/bc-hopper --out report
+    python -m experiments.plot runs/a runs/b --labels "no penalty" "penalty 10" --last-eval 6 --out report
 
 Each RUN_DIR is a folder written by any CLI (offline or online: metrics.csv, summary.json). Runs of the
-same algorithm on the same environment are pooled. Writes REPORT/curves.png (one panel per environment:
-mean normalised score +- 95% CI over seeds against steps, one line per algorithm) and REPORT/scores.md /
-scores.json: per algorithm and environment the final normalised score (mean +- 95% t-interval), and per
-algorithm the interquartile mean over all seeds and environments with a stratified-bootstrap 95% CI, in
-the manner of rliable.
+same algorithm (or, with --labels, the same label) on the same environment are pooled. Writes
+REPORT/curves.png (one panel per environment: mean normalised score +- 95% CI over seeds against steps, one
+line per algorithm) and REPORT/scores.md / scores.json: per algorithm and environment the final normalised
+score (mean +- 95% t-interval; with --last-eval, the score at that evaluation), and per algorithm the
+interquartile mean over all seeds and environments with a stratified-bootstrap 95% CI, in the manner of
+rliable.
 """
 from __future__ import annotations
 
@@ -20,6 +22,7 @@ from collections import defaultdict
 import numpy as np
 
 import nail_jax as nj
+from experiments.argtypes import nonnegative_int
 from nail_jax import io as nio
 from nail_jax.stats import bootstrap_ci, mean_ci95
 
@@ -55,13 +58,30 @@ def main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+", metavar="RUN_DIR")
     p.add_argument("--out", default="report", help="folder for curves.png, scores.md and scores.json")
+    p.add_argument("--labels", nargs="+", metavar="LABEL",
+                   help="one per RUN_DIR: pool runs by label instead of by algorithm, for variants of one "
+                        "algorithm (an ablation); the table's 'algorithm' column then holds the label")
+    p.add_argument("--last-eval", type=nonnegative_int, metavar="E",
+                   help="cut every run after its evaluation E (0 = before training), so that runs of "
+                        "different lengths are compared at the same point")
     args = p.parse_args(argv)
+    if args.labels is not None and len(args.labels) != len(args.runs):
+        p.error(f"--labels: {len(args.labels)} labels for {len(args.runs)} RUN_DIRs. Fix: give one label per "
+                "RUN_DIR, in the same order (quote labels that hold spaces).")
     runs = [read_metrics(r) for r in args.runs]
+    if args.last_eval is not None:
+        short = [r["path"] for r in runs if r["values"].shape[1] <= args.last_eval]
+        if short:
+            p.error(f"--last-eval {args.last_eval}: {short} stop before that evaluation. Fix: pass a smaller "
+                    "--last-eval or finish those runs.")
+        for r in runs:
+            r["x"], r["values"] = r["x"][:args.last_eval + 1], r["values"][:, :args.last_eval + 1]
+    names = args.labels or [r["algorithm"] for r in runs]
     groups = defaultdict(list)
-    for r in runs:
-        groups[(r["env"], r["algorithm"])].append(r)
+    for name, r in zip(names, runs):
+        groups[(r["env"], name)].append(r)
     envs = sorted({k[0] for k in groups})
-    algs = sorted({k[1] for k in groups})
+    algs = list(dict.fromkeys(names)) if args.labels else sorted(set(names))
 
     fig, axes = nj.plotting.pyplot().subplots(1, len(envs), figsize=(5 * len(envs), 3.8), dpi=110, squeeze=False)
     table, final_by_alg = [], defaultdict(dict)

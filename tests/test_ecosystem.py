@@ -1,5 +1,7 @@
 """Ecosystem: the Gymnasium adapter (check_env), Gymnasium demonstration collection and evaluation,
 Minari and D4RL datasets, orbax checkpoints with resume, loggers, the plot report and rendering."""
+import csv
+import io
 import json
 import os
 import shutil
@@ -166,6 +168,18 @@ def test_orbax_resume_equals_uninterrupted_and_loggers(tmp_path):
     assert plot([str(out), "--out", str(tmp_path / "report")]) == 0
     scores = json.loads((tmp_path / "report" / "scores.json").read_text())
     assert scores["aggregate"][0]["algorithm"] == "onail" and (tmp_path / "report" / "curves.png").stat().st_size
+    # an ablation's view: the same run under two labels, cut after its first evaluation
+    ab = ["--out", str(tmp_path / "ab")]
+    assert plot([str(out), str(out), "--labels", "b arm", "a arm", "--last-eval", "1"] + ab) == 0
+    per_env = json.loads((tmp_path / "ab" / "scores.json").read_text())["per_env"]
+    assert [t["algorithm"] for t in per_env] == ["b arm", "a arm"]  # in the order given, not sorted
+    rows = csv.DictReader(io.StringIO(ref_csv))
+    first = np.mean([float(r["normalized_score"]) for r in rows if r["eval_index"] == "1"])
+    assert per_env[0]["final_score"] == pytest.approx(first) and per_env[0]["final_score"] == per_env[1]["final_score"]
+    with pytest.raises(SystemExit):
+        plot([str(out), "--last-eval", "5"] + ab)  # the run has evaluations 0..2 only
+    with pytest.raises(SystemExit):
+        plot([str(out), "--labels", "a", "b"] + ab)
 
 
 def test_iqm_and_bootstrap():
