@@ -289,10 +289,10 @@ def without_options(argv: list[str], parser: argparse.ArgumentParser, dests: set
             skip_value = False
             continue
         name = token.split("=", 1)[0]
-        actions = {id(a): a for s, a in options.items() if s == name}
-        if not actions and name.startswith("--"):  # an abbreviation: argparse accepted it, so it is unique
-            actions = {id(a): a for s, a in options.items() if s.startswith(name)}
-        action = next(iter(actions.values())) if len(actions) == 1 else None
+        action = options.get(name)
+        if action is None and name.startswith("--"):  # an abbreviation: argparse accepted it, so it is unique
+            matches = {id(a): a for s, a in options.items() if s.startswith(name)}  # (one action, several strings)
+            action = next(iter(matches.values())) if len(matches) == 1 else None
         if action is not None and action.dest in dests:
             skip_value = "=" not in token and action.nargs != 0  # `--output-dir D`: D goes too
             continue
