@@ -17,6 +17,21 @@ _FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expen
 _flags = os.environ.get("XLA_FLAGS", "")
 os.environ["XLA_FLAGS"] = " ".join([_flags] + [f for f in _FAST_COMPILE if f.split("=")[0] not in _flags]).strip()
 
+# XLA's legacy CPU fusion emitters compile these programs about a third faster than its default MLIR ones
+# (the whole suite on 2 cores: 7 min 55 s against 10 min 7 s). An XLA that no longer has the flag aborts on
+# it, so one fresh process tries it first, once per session (xdist's workers inherit the result).
+LEGACY_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
+if LEGACY_EMITTERS.split("=")[0] not in os.environ["XLA_FLAGS"] and "NAIL_JAX_TESTS_XLA_PROBED" not in os.environ:
+    import subprocess  # noqa: E402
+    import sys  # noqa: E402
+
+    _probe_flags = f"{os.environ['XLA_FLAGS']} {LEGACY_EMITTERS}"
+    _probe = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], capture_output=True,
+                            env=dict(os.environ, XLA_FLAGS=_probe_flags))
+    os.environ["NAIL_JAX_TESTS_XLA_PROBED"] = "1"
+    if _probe.returncode == 0:
+        os.environ["XLA_FLAGS"] = _probe_flags
+
 # Several tests compile the very same program in different processes (a run, its killed twin, its
 # resumption; xdist workers). A compilation cache shared by them, empty at the start of a fresh checkout,
 # compiles each such program once.

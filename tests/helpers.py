@@ -29,6 +29,14 @@ def jit_long_run(fun, **kwargs):
     return jax.jit(fun, compiler_options={"xla_backend_optimization_level": 2}, **kwargs)
 
 
+# conftest's legacy CPU fusion emitters, where this XLA has them; `DEFAULT_EMITTERS` (compiler_options for one
+# jit) undoes them for the tests that hold two different programs to float32 rounding: the default emitters
+# round a scan and a while loop over the same BC steps alike (1e-6 after 1500 steps), the legacy ones do not
+# (1e-4).
+DEFAULT_EMITTERS = ({"xla_cpu_use_fusion_emitters": True}
+                    if "--xla_cpu_use_fusion_emitters=false" in os.environ.get("XLA_FLAGS", "") else {})
+
+
 def run_module_long(module, args, **kwargs) -> subprocess.CompletedProcess:
     """`python -m module *args` in a fresh process at XLA's full backend optimisation (for CLI runs that
     train for seconds; see `jit_long_run`), with the rest of conftest's environment. Output is captured."""

@@ -8,7 +8,7 @@ import nail_jax as nj
 from nail_jax import ConfigError
 from nail_jax.offline import bc
 from nail_jax.offline.train import sample_batch
-from tests.helpers import run_planted_divergence, scale_per_seed, synthetic_dataset
+from tests.helpers import DEFAULT_EMITTERS, run_planted_divergence, scale_per_seed, synthetic_dataset
 
 SMALL = dict(hidden=(16, 16), batch_size=8)
 
@@ -305,9 +305,9 @@ def test_bc_scan_while_equals_scan_and_stops_with_the_last_seed(pointmass):
     block = bc.make_block(alg, lambda k: sample_batch(d, k, alg.config.batch_size), d.val_obs, d.val_action)
     es0 = jax.vmap(lambda k: bc.init_early_stopping(alg.init(k)))(jax.random.split(jax.random.key(0), 3))
     ks = jax.vmap(lambda k: jax.random.split(k, 30))(jax.random.split(jax.random.key(1), 3))
-    full = jax.jit(jax.vmap(lambda e, k: jax.lax.scan(block, e, k)[0]))(es0, ks)
-    early, runs = jax.jit(jax.vmap(lambda e, k: bc.scan_while(lambda x, kk: block(x, kk)[0], e, k,
-                                                               lambda x: ~x.stopped)))(es0, ks)
+    full = jax.jit(jax.vmap(lambda e, k: jax.lax.scan(block, e, k)[0]), compiler_options=DEFAULT_EMITTERS)(es0, ks)
+    early_exit = lambda e, k: bc.scan_while(lambda x, kk: block(x, kk)[0], e, k, lambda x: ~x.stopped)
+    early, runs = jax.jit(jax.vmap(early_exit), compiler_options=DEFAULT_EMITTERS)(es0, ks)
     assert bool(np.all(np.asarray(full.stopped)))
     np.testing.assert_array_equal(early.steps_taken, full.steps_taken)
     np.testing.assert_array_equal(runs, np.asarray(full.steps_taken) // 50)  # each seed ran until it stopped
