@@ -1,4 +1,6 @@
 import os
+import subprocess
+import sys
 
 # Tests run on the CPU; keep XLA from grabbing all cores' worth of threads per process.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -18,13 +20,10 @@ _flags = os.environ.get("XLA_FLAGS", "")
 os.environ["XLA_FLAGS"] = " ".join([_flags] + [f for f in _FAST_COMPILE if f.split("=")[0] not in _flags]).strip()
 
 # XLA's legacy CPU fusion emitters compile these programs about a third faster than its default MLIR ones
-# (the whole suite on 2 cores: 7 min 55 s against 10 min 7 s). An XLA that no longer has the flag aborts on
+# (the whole suite on 2 cores: 7 min 50 s against 10 min 28 s). An XLA that no longer has the flag aborts on
 # it, so one fresh process tries it first, once per session (xdist's workers inherit the result).
 LEGACY_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
 if LEGACY_EMITTERS.split("=")[0] not in os.environ["XLA_FLAGS"] and "NAIL_JAX_TESTS_XLA_PROBED" not in os.environ:
-    import subprocess  # noqa: E402
-    import sys  # noqa: E402
-
     _probe_flags = f"{os.environ['XLA_FLAGS']} {LEGACY_EMITTERS}"
     _probe = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], capture_output=True,
                             env=dict(os.environ, XLA_FLAGS=_probe_flags))
