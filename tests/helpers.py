@@ -8,6 +8,7 @@ import jax
 import numpy as np
 
 from nail_jax import data
+from tests.conftest import LEGACY_EMITTERS
 
 # fresh processes run from the repository's root, which `python -m` puts on their path
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -33,8 +34,7 @@ def jit_long_run(fun, **kwargs):
 # jit) undoes them for the tests that hold two different programs to float32 rounding: the default emitters
 # round a scan and a while loop over the same BC steps alike (1e-6 after 1500 steps), the legacy ones do not
 # (1e-4).
-DEFAULT_EMITTERS = ({"xla_cpu_use_fusion_emitters": True}
-                    if "--xla_cpu_use_fusion_emitters=false" in os.environ.get("XLA_FLAGS", "") else {})
+DEFAULT_EMITTERS = {"xla_cpu_use_fusion_emitters": True} if LEGACY_EMITTERS in os.environ.get("XLA_FLAGS", "") else {}
 
 
 def run_module_long(module, args, **kwargs) -> subprocess.CompletedProcess:
