@@ -45,7 +45,7 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--disc-lr", type=float, default=_ONLINE.disc_lr, help="discriminator learning rate")
     p.add_argument("--disc-window", type=positive_int, default=_ONLINE.disc_window,
                    help="iterations of agent samples the discriminator draws from (1: the fresh ones, Algorithm 1; "
-                        "more: also the replay buffer's older ones, a mixture of past policies; see README)")
+                        "more: also the replay buffer's older ones, a mixture of past policies; see docs/online.md)")
     p.add_argument("--batch-size", type=positive_int, default=_SAC.batch_size,
                    help="SAC and discriminator minibatch size")
     p.add_argument("--buffer-size", type=positive_int, default=_SAC.buffer_size,

@@ -42,7 +42,7 @@ class TrainConfig:
     init_states: str = "all"  # s0: "all" expert states (O-NAIL) or the "first" state of each trajectory
     bc_warm_start: bool = True
     split_seed: int = 0  # the train/validation split of trajectories
-    # Performance knobs (benchmarks/README measure them); none changes the maths.
+    # Performance knobs (benchmarks/offline_throughput.py measures them: docs/benchmarks.md); none changes the maths.
     matmul_precision: str = "float32"  # see nail_jax.precision: "float32" | "tensorfloat32" | "bfloat16" | "default"
     scan_unroll: int = 1  # gradient steps per iteration of each phase's lax.scan loop
     pi_tilde_tables: bool | None = None  # O-NAIL: tabulate pi~ once per iteration (None: when it pays off)

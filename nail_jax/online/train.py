@@ -63,7 +63,7 @@ class OnlineConfig:
     # NAIL / AIRL: keep the policy's entropy above this level with a tuned multiplier on -log pi (None: off).
     # NAIL's policy step regularises only towards pi~ (KL(pi || pi~)); the entropy is held up by the -log pi~
     # inside log q/p~, which an unstructured classifier stops representing once pi~ narrows, and then the
-    # entropy collapses (README). The floor is inactive wherever the policy stays above it, e.g. at an expert
+    # entropy collapses (docs/online.md). The floor is inactive wherever the policy stays above it, e.g. at an expert
     # whose entropy is higher. GAIL tunes its alpha toward sac.target_entropy instead.
     entropy_floor: float | None = None
     disc_steps: int = 50
@@ -71,7 +71,7 @@ class OnlineConfig:
     # alone); W > 1 draws from the last W iterations' rows of the replay buffer (the warm-up's random actions
     # too while fewer are stored), so phi~ estimates q over a mixture of the last W policies rather than over
     # pi~'s own distribution. Outside Algorithm 1; meant to damp the policy-discriminator cycle, it made NAIL
-    # on halfcheetah no steadier (README).
+    # on halfcheetah no steadier (docs/online.md).
     disc_window: int = 1
     # NAIL: the weight lambda >= 1 on KL(pi || pi~) in the policy step, E[r_adv - lambda (log pi - log pi~)]
     # (1: Eq. lb_objective). It lowers J by (lambda - 1) E[KL(pi || pi~)], zero at pi = pi~, so the fixed points
