@@ -101,7 +101,9 @@ def main(argv=None) -> int:
             final_by_alg[alg][env] = sc[:, -1]
         ax.axhline(1.0, color="k", ls="--", lw=1)
         ax.set_title(env)
-        ax.set_xlabel(rs[0]["x_name"].replace("_", " ") if rs else "steps")
+        # From any run of this panel: the last label may have none here.
+        x_name = next(g[0]["x_name"] for (e, _), g in groups.items() if e == env)
+        ax.set_xlabel(x_name.replace("_", " "))
         ax.set_ylabel("normalised score")
         ax.legend(fontsize=8)
     fig.tight_layout()
