@@ -22,14 +22,15 @@ from collections import defaultdict
 import numpy as np
 
 import nail_jax as nj
-from experiments.argtypes import nonnegative_int
+from experiments.argtypes import nonnegative_int, positive_int
 from nail_jax import io as nio
 from nail_jax.stats import bootstrap_ci, mean_ci95
 
 
 def read_metrics(path: str, column: str = "normalized_score") -> dict:
-    """{'algorithm', 'env', 'x_name', 'x' [E], 'values' [seeds, E], 'path'} of one run folder's metrics.csv:
-    `column` per seed and evaluation, against env steps (online runs) or gradient steps (offline runs)."""
+    """{'algorithm', 'env', 'x_name', 'x' [E], 'x_seeds' [seeds, E], 'values' [seeds, E], 'path'} of one run
+    folder's metrics.csv: `column` per seed and evaluation, against env steps (online runs) or gradient steps
+    (offline runs); 'x' is the mean over seeds of 'x_seeds' (BC warm starts differ in length per seed)."""
     csv_path = os.path.join(path, "metrics.csv")
     if not os.path.exists(csv_path):
         raise SystemExit(f"error: {path!r} holds no metrics.csv. Fix: pass folders written by experiments.* CLIs.")
@@ -47,7 +48,7 @@ def read_metrics(path: str, column: str = "normalized_score") -> dict:
         values[s, e] = float(r[column])
         x[s, e] = float(r[x_name])
     return {"algorithm": rows[0]["algorithm"], "env": rows[0]["env"], "x_name": x_name, "x": x.mean(0),
-            "values": values, "path": path}
+            "x_seeds": x, "values": values, "path": path}
 
 
 def main(argv=None) -> int:
@@ -64,11 +65,22 @@ def main(argv=None) -> int:
     p.add_argument("--last-eval", type=nonnegative_int, metavar="E",
                    help="cut every run after its evaluation E (0 = before training), so that runs of "
                         "different lengths are compared at the same point")
+    p.add_argument("--first-seeds", type=positive_int, metavar="N",
+                   help="keep the first N seeds of every run (seed index < N), so that a run of many seeds is "
+                        "compared with a shorter one on the seeds they share (the same warm starts)")
     args = p.parse_args(argv)
     if args.labels is not None and len(args.labels) != len(args.runs):
         p.error(f"--labels: {len(args.labels)} labels for {len(args.runs)} RUN_DIRs. Fix: give one label per "
                 "RUN_DIR, in the same order (quote labels that hold spaces).")
     runs = [read_metrics(r) for r in args.runs]
+    if args.first_seeds is not None:
+        short = [r["path"] for r in runs if r["values"].shape[0] < args.first_seeds]
+        if short:
+            p.error(f"--first-seeds {args.first_seeds}: {short} hold fewer seeds. Fix: pass a smaller "
+                    "--first-seeds.")
+        for r in runs:  # the x-axis too: the kept seeds' own step counts
+            r["x_seeds"], r["values"] = r["x_seeds"][:args.first_seeds], r["values"][:args.first_seeds]
+            r["x"] = r["x_seeds"].mean(0)
     if args.last_eval is not None:
         short = [r["path"] for r in runs if r["values"].shape[1] <= args.last_eval]
         if short:

@@ -176,8 +176,16 @@ def test_orbax_resume_equals_uninterrupted_and_loggers(tmp_path):
     rows = csv.DictReader(io.StringIO(ref_csv))
     first = np.mean([float(r["normalized_score"]) for r in rows if r["eval_index"] == "1"])
     assert per_env[0]["final_score"] == pytest.approx(first) and per_env[0]["final_score"] == per_env[1]["final_score"]
+    # a many-seed run set against a shorter one on their shared seeds: only seed 0 is kept
+    assert plot([str(out), "--first-seeds", "1", "--last-eval", "1"] + ab) == 0
+    seed0 = [float(r["normalized_score"]) for r in csv.DictReader(io.StringIO(ref_csv))
+             if r["eval_index"] == "1" and r["seed"] == "0"]
+    per_env = json.loads((tmp_path / "ab" / "scores.json").read_text())["per_env"]
+    assert per_env[0]["seeds"] == 1 and per_env[0]["final_score"] == pytest.approx(seed0[0])
     with pytest.raises(SystemExit):
         plot([str(out), "--last-eval", "5"] + ab)  # the run has evaluations 0..2 only
+    with pytest.raises(SystemExit):
+        plot([str(out), "--first-seeds", "3"] + ab)  # the run has 2 seeds
     with pytest.raises(SystemExit):
         plot([str(out), "--labels", "a", "b"] + ab)
 
