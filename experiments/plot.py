@@ -80,14 +80,13 @@ def main(argv=None) -> int:
                     "--first-seeds.")
         for r in runs:  # the x-axis too: the kept seeds' own step counts
             r["x_seeds"], r["values"] = r["x_seeds"][:args.first_seeds], r["values"][:args.first_seeds]
-            r["x"] = r["x_seeds"].mean(0)
     if args.last_eval is not None:
         short = [r["path"] for r in runs if r["values"].shape[1] <= args.last_eval]
         if short:
             p.error(f"--last-eval {args.last_eval}: {short} stop before that evaluation. Fix: pass a smaller "
                     "--last-eval or finish those runs.")
         for r in runs:
-            r["x"], r["values"] = r["x"][:args.last_eval + 1], r["values"][:, :args.last_eval + 1]
+            r["x_seeds"], r["values"] = r["x_seeds"][:, :args.last_eval + 1], r["values"][:, :args.last_eval + 1]
     names = args.labels or [r["algorithm"] for r in runs]
     groups = defaultdict(list)
     for name, r in zip(names, runs):
@@ -104,7 +103,7 @@ def main(argv=None) -> int:
                 continue
             n_e = min(r["values"].shape[1] for r in rs)  # pooled runs are cut to their common length
             sc = np.concatenate([r["values"][:, :n_e] for r in rs])
-            x = rs[0]["x"][:n_e]
+            x = rs[0]["x_seeds"][:, :n_e].mean(0)
             st = np.array([mean_ci95(sc[:, e]) for e in range(n_e)])
             ax.plot(x, st[:, 0], color=f"C{i}", lw=2, label=f"{alg} ({sc.shape[0]} seeds)")
             ax.fill_between(x, st[:, 0] - st[:, 1], st[:, 0] + st[:, 1], color=f"C{i}", alpha=0.2)
