@@ -215,9 +215,9 @@ def gather_results(root: str, out: str) -> list[dict]:
 
 
 def _curves(run_dir: str):
-    """(gradient steps [E], stochastic returns [seeds, E]) of one finished configuration."""
+    """(gradient steps [E], mean over seeds; stochastic returns [seeds, E]) of one finished configuration."""
     m = read_metrics(run_dir, "return_stochastic")
-    return m["x"], m["values"]
+    return m["x_seeds"].mean(0), m["values"]
 
 
 def verdict(a: tuple[float, float], b: tuple[float, float]) -> str:

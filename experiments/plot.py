@@ -28,9 +28,9 @@ from nail_jax.stats import bootstrap_ci, mean_ci95
 
 
 def read_metrics(path: str, column: str = "normalized_score") -> dict:
-    """{'algorithm', 'env', 'x_name', 'x' [E], 'x_seeds' [seeds, E], 'values' [seeds, E], 'path'} of one run
-    folder's metrics.csv: `column` per seed and evaluation, against env steps (online runs) or gradient steps
-    (offline runs); 'x' is the mean over seeds of 'x_seeds' (BC warm starts differ in length per seed)."""
+    """{'algorithm', 'env', 'x_name', 'x_seeds' [seeds, E], 'values' [seeds, E], 'path'} of one run folder's
+    metrics.csv: `column` per seed and evaluation, against env steps (online runs) or gradient steps (offline
+    runs), each seed's own (BC warm starts differ in length per seed; a plot's axis is their mean)."""
     csv_path = os.path.join(path, "metrics.csv")
     if not os.path.exists(csv_path):
         raise SystemExit(f"error: {path!r} holds no metrics.csv. Fix: pass folders written by experiments.* CLIs.")
@@ -47,8 +47,8 @@ def read_metrics(path: str, column: str = "normalized_score") -> dict:
         s, e = seeds.index(int(r["seed"])), evals.index(int(r["eval_index"]))
         values[s, e] = float(r[column])
         x[s, e] = float(r[x_name])
-    return {"algorithm": rows[0]["algorithm"], "env": rows[0]["env"], "x_name": x_name, "x": x.mean(0),
-            "x_seeds": x, "values": values, "path": path}
+    return {"algorithm": rows[0]["algorithm"], "env": rows[0]["env"], "x_name": x_name, "x_seeds": x,
+            "values": values, "path": path}
 
 
 def main(argv=None) -> int:
