@@ -146,30 +146,30 @@ def setup(algorithm: str, args) -> Experiment:
                 "final_disc_accuracy": float(np.nanmean(last("disc_accuracy"))),
                 "diverged_seeds": diverged_seeds(metrics, "env step")}
 
-    finish = None
-    if args.transfer:
-        def finish(carry, out):
-            transfer = online.make_transfer(config, env, ds)
-            fn = jax.jit(jax.vmap(transfer))
-            keys = jax.random.split(jax.random.key(args.seed + 1), args.num_seeds)
-            frozen = (carry.disc_params, carry.pi_tilde_params)
-            t0 = time.perf_counter()
-            compiled = fn.lower(keys, frozen).compile()
-            compile_s = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            _, m = jax.block_until_ready(compiled(keys, frozen))
-            run_s = time.perf_counter() - t0
-            final = np.asarray(m.stochastic_return)[:, -1]
-            norm = normalized_score(final, expert, random_)
-            curve = [[float(x) for x in row] for row in np.asarray(m.stochastic_return)]
-            print(f"reward transfer: fresh policy on the frozen learned reward reached {mean_ci95(final)[0]:.2f} "
-                  f"(normalised {mean_ci95(norm)[0]:.3f}); run {run_s:.1f} s + compile {compile_s:.1f} s")
-            return {"transfer": {"diverged_seeds": diverged_seeds(m, "env step", "reward-transfer seeds"),
-                                 "per_seed_final_return": final.tolist(), "final_return_mean": mean_ci95(final)[0],
-                                 "final_return_ci95": mean_ci95(final)[1], "normalized_score": mean_ci95(norm)[0],
-                                 "normalized_score_ci95": mean_ci95(norm)[1], "returns_per_eval": curve,
-                                 "env_steps": np.asarray(m.env_steps)[0].tolist(),
-                                 "wall_time_s": run_s, "compile_time_s": compile_s}}
+    def transfer_and_report(carry, out):
+        transfer = online.make_transfer(config, env, ds)
+        fn = jax.jit(jax.vmap(transfer))
+        keys = jax.random.split(jax.random.key(args.seed + 1), args.num_seeds)
+        frozen = (carry.disc_params, carry.pi_tilde_params)
+        t0 = time.perf_counter()
+        compiled = fn.lower(keys, frozen).compile()
+        compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        _, m = jax.block_until_ready(compiled(keys, frozen))
+        run_s = time.perf_counter() - t0
+        final = np.asarray(m.stochastic_return)[:, -1]
+        norm = normalized_score(final, expert, random_)
+        curve = [[float(x) for x in row] for row in np.asarray(m.stochastic_return)]
+        print(f"reward transfer: fresh policy on the frozen learned reward reached {mean_ci95(final)[0]:.2f} "
+              f"(normalised {mean_ci95(norm)[0]:.3f}); run {run_s:.1f} s + compile {compile_s:.1f} s")
+        return {"transfer": {"diverged_seeds": diverged_seeds(m, "env step", "reward-transfer seeds"),
+                             "per_seed_final_return": final.tolist(), "final_return_mean": mean_ci95(final)[0],
+                             "final_return_ci95": mean_ci95(final)[1], "normalized_score": mean_ci95(norm)[0],
+                             "normalized_score_ci95": mean_ci95(norm)[1], "returns_per_eval": curve,
+                             "env_steps": np.asarray(m.env_steps)[0].tolist(),
+                             "wall_time_s": run_s, "compile_time_s": compile_s}}
+
+    finish = transfer_and_report if args.transfer else None
 
     cfg = dataclasses.asdict(config)
     cfg["observation"] = str(config.observation)

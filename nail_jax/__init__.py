@@ -11,6 +11,6 @@ __version__ = "0.1.0"
 __all__ = [
     "Algorithm", "BCConfig", "Batch", "ConfigError", "Dataset", "DatasetError", "NailError", "Normalizer",
     "OfflineState", "ONAILConfig", "TrainConfig", "Transitions", "ValueDiceConfig", "data", "distributions",
-    "envs", "load_demos", "losses", "make_algorithm", "make_program", "make_train", "make_update_fn", "networks",
-    "tabular",
+    "envs", "load_demos", "load_policy", "losses", "make_algorithm", "make_program", "make_train", "make_update_fn",
+    "networks", "plotting", "precision", "stats", "tabular",
 ]

@@ -247,10 +247,10 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
         disc_params, pi_tilde = aux
         return reward_of(disc_params, _samples(b), pi_tilde)
 
-    log_prior_fn = None
-    if model.log_prior is not None:
-        def log_prior_fn(obs, action, aux):
-            return model.log_prior(aux[1], obs, action)
+    def log_prior(obs, action, aux):
+        return model.log_prior(aux[1], obs, action)
+
+    log_prior_fn = log_prior if model.log_prior is not None else None
 
     train_env = envs_lib.WithoutTermination(env) if config.fixed_horizon else env
     sac = sac_lib.make_sac(sac_cfg, train_env, reward_fn, log_prior_fn)
