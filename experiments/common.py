@@ -713,6 +713,15 @@ def evaluate_snapshots(program, snapshots, history, mesh, data):
 CSV_NAMES = {"stochastic_return": "return_stochastic", "deterministic_return": "return_deterministic"}
 
 
+def final_scores(final, expert, random_) -> dict:
+    """summary.json's score fields from the final stochastic returns [seeds]: each seed's, their mean and 95%
+    t-interval, and the same for the normalised score (ret - random) / (expert - random)."""
+    mean, ci = mean_ci95(final)
+    norm_mean, norm_ci = mean_ci95(normalized_score(final, expert, random_))
+    return {"per_seed_final_return": np.asarray(final).tolist(), "final_return_mean": mean, "final_return_ci95": ci,
+            "normalized_score": norm_mean, "normalized_score_ci95": norm_ci}
+
+
 def metrics_csv(algorithm: str, env_name: str, metrics, expert, random_) -> str:
     """One row per seed and evaluation: every metric field, with the normalised score after the returns."""
     fields = list(metrics._fields)
@@ -799,7 +808,6 @@ def write_outputs(out, algorithm, env_name, ds, exp: Experiment, carry, metrics,
     nio.atomic_write_text(os.path.join(out, "metrics.csv"), metrics_csv(algorithm, env_name, metrics, expert, random_))
 
     final = metrics.stochastic_return[:, -1]
-    final_mean, final_ci = mean_ci95(final)
     S = final.shape[0]
     band = metrics.stochastic_return[:, 0] if exp.x_field == "gradient_steps" and algorithm != "bc" else None
     steps = np.asarray(getattr(metrics, exp.x_field)).mean(0)
@@ -810,14 +818,11 @@ def write_outputs(out, algorithm, env_name, ds, exp: Experiment, carry, metrics,
 
     program = exp.program
     save_run_policy(os.path.join(out, "policy.msgpack"), exp, program.policy_params(carry), normalizer)
-    norm = normalized_score(final, expert, random_)
     summary = {
         "algorithm": algorithm, "env": env_name, "num_seeds": int(S), "num_demos": ds.num_trajectories,
-        "per_seed_final_return": final.tolist(),
+        **final_scores(final, expert, random_),
         "per_seed_final_return_deterministic": metrics.deterministic_return[:, -1].tolist(),
-        "final_return_mean": final_mean, "final_return_ci95": final_ci,
         "expert_return": expert, "random_return": random_,
-        "normalized_score": mean_ci95(norm)[0], "normalized_score_ci95": mean_ci95(norm)[1],
         "wall_time_s": wall_s, "compile_time_s": compile_s, "device": device, "cpu": cpu_name(),
     }
     summary.update(exp.summary(metrics, wall_s, carry))
@@ -825,7 +830,8 @@ def write_outputs(out, algorithm, env_name, ds, exp: Experiment, carry, metrics,
         summary.update(exp.finish(carry, out))
     summary.update(extra or {})
     nio.atomic_write_json(os.path.join(out, "summary.json"), summary)
-    print(f"final return {final_mean:.2f} +- {final_ci:.2f} (95% CI over {S} seeds); normalised score "
+    print(f"final return {summary['final_return_mean']:.2f} +- {summary['final_return_ci95']:.2f} (95% CI over {S} "
+          f"seeds); normalised score "
           f"{summary['normalized_score']:.3f}; run {wall_s:.1f} s + compile {compile_s:.1f} s on {device}")
     print(f"wrote {out}/{{config.json, metrics.csv, curve.png, summary.json, policy.msgpack}}")
     return summary

@@ -11,10 +11,9 @@ import numpy as np
 
 import nail_jax as nj
 from experiments.argtypes import nonnegative_int, positive_int
-from experiments.common import Experiment, add_shared_arguments, diverged_seeds, load_dataset
+from experiments.common import Experiment, add_shared_arguments, diverged_seeds, final_scores, load_dataset
 from nail_jax import online
 from nail_jax.rl.sac import SACConfig
-from nail_jax.stats import mean_ci95, normalized_score
 
 DEFAULT_ENV_STEPS = {"pointmass": 100_000}  # Brax environments: 20M
 # The flags that map one-to-one onto a config field take that field's default, so the CLI and the library
@@ -157,16 +156,12 @@ def setup(algorithm: str, args) -> Experiment:
         t0 = time.perf_counter()
         _, m = jax.block_until_ready(compiled(keys, frozen))
         run_s = time.perf_counter() - t0
-        final = np.asarray(m.stochastic_return)[:, -1]
-        norm = normalized_score(final, expert, random_)
+        scores = final_scores(np.asarray(m.stochastic_return)[:, -1], expert, random_)
         curve = [[float(x) for x in row] for row in np.asarray(m.stochastic_return)]
-        print(f"reward transfer: fresh policy on the frozen learned reward reached {mean_ci95(final)[0]:.2f} "
-              f"(normalised {mean_ci95(norm)[0]:.3f}); run {run_s:.1f} s + compile {compile_s:.1f} s")
-        return {"transfer": {"diverged_seeds": diverged_seeds(m, "env step", "reward-transfer seeds"),
-                             "per_seed_final_return": final.tolist(), "final_return_mean": mean_ci95(final)[0],
-                             "final_return_ci95": mean_ci95(final)[1], "normalized_score": mean_ci95(norm)[0],
-                             "normalized_score_ci95": mean_ci95(norm)[1], "returns_per_eval": curve,
-                             "env_steps": np.asarray(m.env_steps)[0].tolist(),
+        print(f"reward transfer: fresh policy on the frozen learned reward reached {scores['final_return_mean']:.2f} "
+              f"(normalised {scores['normalized_score']:.3f}); run {run_s:.1f} s + compile {compile_s:.1f} s")
+        return {"transfer": {"diverged_seeds": diverged_seeds(m, "env step", "reward-transfer seeds"), **scores,
+                             "returns_per_eval": curve, "env_steps": np.asarray(m.env_steps)[0].tolist(),
                              "wall_time_s": run_s, "compile_time_s": compile_s}}
 
     finish = transfer_and_report if args.transfer else None
