@@ -723,7 +723,11 @@ def final_scores(final, expert, random_) -> dict:
 
 
 def metrics_csv(algorithm: str, env_name: str, metrics, expert, random_) -> str:
-    """One row per seed and evaluation: every metric field, with the normalised score after the returns."""
+    """One row per seed and evaluation: every metric field, with the normalised score after the returns.
+
+    `seed` is the row's index i in the run's seed axis (key i of `jax.random.split(jax.random.key(--seed),
+    --num-seeds)`), not --seed itself; `eval_index` 0 is the first point: after the
+    BC warm start where the method has one, before any other training."""
     fields = list(metrics._fields)
     cols = [CSV_NAMES.get(f, f) for f in fields]
     at = cols.index("return_deterministic") + 1
