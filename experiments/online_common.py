@@ -156,8 +156,9 @@ def setup(algorithm: str, args) -> Experiment:
         t0 = time.perf_counter()
         _, m = jax.block_until_ready(compiled(keys, frozen))
         run_s = time.perf_counter() - t0
-        scores = final_scores(np.asarray(m.stochastic_return)[:, -1], expert, random_)
-        curve = [[float(x) for x in row] for row in np.asarray(m.stochastic_return)]
+        returns = np.asarray(m.stochastic_return)  # [seeds, evaluations]
+        scores = final_scores(returns[:, -1], expert, random_)
+        curve = returns.tolist()
         print(f"reward transfer: fresh policy on the frozen learned reward reached {scores['final_return_mean']:.2f} "
               f"(normalised {scores['normalized_score']:.3f}); run {run_s:.1f} s + compile {compile_s:.1f} s")
         return {"transfer": {"diverged_seeds": diverged_seeds(m, "env step", "reward-transfer seeds"), **scores,
