@@ -16,6 +16,7 @@ import json
 import os
 import platform
 import shlex
+import shutil
 import sys
 import time
 from typing import Any, Callable, NamedTuple
@@ -574,6 +575,8 @@ def drive(algorithm: str, args, argv, setup) -> int:
         snapshots = [(sh.to_host(snap_params(carry)), np.asarray(jax.vmap(
             lambda k: jax.random.key_data(program.init_eval_key(k)))(keys)))] if deferred else []
         if deferred:
+            if is_main:  # an overwritten run's snapshots and saved returns are not this run's
+                shutil.rmtree(snap_dir, ignore_errors=True)
             write_snapshot(0, snapshots[0])
         keep_point(0)
 
@@ -625,14 +628,22 @@ def drive(algorithm: str, args, argv, setup) -> int:
                           f"checkpoint saved. Resume with: python -m experiments.{algorithm} --resume {out}",
                           file=sys.stderr)
                     return 130
+        eval_compile_s = earlier_eval_s = 0.0
+        if deferred:  # resumable by one process only: every process must roll out the same points
+            alone = jax.process_count() == 1
+            history, eval_compile_s, earlier_eval_s = evaluate_snapshots(
+                program, snapshots, history, mesh, data, snap_dir if alone else None, is_main, stop if alone else None)
+    except EvaluationInterrupted as e:
+        print(f"\ninterrupted (signal {e.signum}) during the deferred evaluation, after {e.done} of its {e.total} "
+              f"points; their returns are saved. Resume with: python -m experiments.{algorithm} --resume {out}",
+              file=sys.stderr)
+        return 130
     finally:
         stop.restore()
         loggers.close()
-    eval_compile_s = 0.0
-    if deferred:
-        history, eval_compile_s = evaluate_snapshots(program, snapshots, history, mesh, data)
     jax.block_until_ready(carry)
-    wall_s = prior_wall + time.perf_counter() - t0 - eval_compile_s  # run time: compiles are reported apart
+    # run time, with an interrupted evaluation's rollouts; compiles are reported apart
+    wall_s = prior_wall + earlier_eval_s + time.perf_counter() - t0 - eval_compile_s
     compile_s += eval_compile_s
 
     metrics = stack_points(history)
@@ -645,7 +656,6 @@ def drive(algorithm: str, args, argv, setup) -> int:
                              run_config)
     if is_main:
         if deferred:  # their returns are in metrics.csv and the final policy in policy.msgpack
-            import shutil
             shutil.rmtree(snap_dir, ignore_errors=True)
     return 0
 
@@ -672,19 +682,33 @@ def progress_loss(m) -> dict:
 CPU_DEFERRED_EVAL_ENVS = 400
 
 
-def evaluate_snapshots(program, snapshots, history, mesh, data):
+def evaluate_snapshots(program, snapshots, history, mesh, data, saved_dir=None, is_main=True, stop=None):
     """Fill the returns of every evaluation point (NaN under `deferred_eval`) from batched rollouts of their
     policies: [seeds, points] environments at once (on a CPU, groups of points of at most
     CPU_DEFERRED_EVAL_ENVS environments, all run by one compiled program). `data` is the seeds' data as
-    `seed_inputs` gives it."""
+    `seed_inputs` gives it.
+
+    With `saved_dir`, each group's returns are written there as it finishes and the points whose returns are
+    already there are not rolled out again, so a run killed during a long CPU evaluation resumes it; with
+    `stop` (a `_StopFlag`), a signal between two groups raises `EvaluationInterrupted`."""
     from nail_jax import sharding as sh
     from nail_jax.deferred import evaluate_points
 
     E, S = len(snapshots), np.asarray(snapshots[0][1]).shape[0]
+    returns, earlier_s = load_saved_returns(saved_dir, S) if saved_dir is not None else ({}, 0.0)
+    todo = [e for e in range(E) if e not in returns]
+    filled = lambda: [h._replace(stochastic_return=returns[e][0], deterministic_return=returns[e][1])
+                      for e, h in enumerate(history)]
+    if returns:
+        print(f"resuming the deferred evaluation: {len(todo)} of {E} evaluation points left")
+    if not todo:
+        return filled(), 0.0, earlier_s
     per_point = S * program.config.eval_episodes
-    group = E if jax.devices()[0].platform != "cpu" else max(1, min(E, CPU_DEFERRED_EVAL_ENVS // per_point))
-    n_groups = -(-E // group)
-    padded = snapshots + [snapshots[-1]] * (n_groups * group - E)  # the last group is padded with repeats
+    group = len(todo) if jax.devices()[0].platform != "cpu" else max(
+        1, min(len(todo), CPU_DEFERRED_EVAL_ENVS // per_point))
+    n_groups = -(-len(todo) // group)
+    # the last group is padded with repeats of its last point
+    padded = [snapshots[e] for e in todo] + [snapshots[todo[-1]]] * (n_groups * group - len(todo))
 
     def group_args(g):
         part = padded[g * group:(g + 1) * group]
@@ -696,18 +720,54 @@ def evaluate_snapshots(program, snapshots, history, mesh, data):
     compiled = jax.jit(rollout).lower(*group_args(0), data).compile()
     compile_s = time.perf_counter() - t
     t = time.perf_counter()
-    outs = []
     for g in range(n_groups):
-        outs.append([np.asarray(x) for x in compiled(*group_args(g), data)])
+        t_g = time.perf_counter()
+        r_s, r_d = (np.asarray(x)[:, :len(todo) - g * group] for x in compiled(*group_args(g), data))
+        points = todo[g * group:(g + 1) * group]
+        returns.update({e: (r_s[:, j], r_d[:, j]) for j, e in enumerate(points)})
+        if saved_dir is not None and is_main and n_groups > 1:
+            nio.atomic_write(os.path.join(saved_dir, f"returns-{points[0]:05d}-{points[-1]:05d}.npz"),
+                             lambda f: np.savez(f, points=np.asarray(points), stochastic=r_s, deterministic=r_d,
+                                                seconds=time.perf_counter() - t_g))
         if n_groups > 1:
-            print(f"  evaluation points {g * group + 1}-{min(E, (g + 1) * group)} of {E} done "
+            print(f"  evaluation points {points[0] + 1}-{points[-1] + 1} of {E} done "
                   f"({time.perf_counter() - t:.0f} s)", flush=True)
-    r_s, r_d = (np.concatenate([o[i] for o in outs], axis=1)[:, :E] for i in (0, 1))
+        if stop is not None and stop.signum is not None and g + 1 < n_groups:
+            raise EvaluationInterrupted(stop.signum, len(returns), E)
     where = "one rollout" if n_groups == 1 else f"{n_groups} rollouts of {group} points"
-    print(f"evaluated {E} evaluation points x {S} seeds in {where}: "
+    print(f"evaluated {len(todo)} evaluation points x {S} seeds in {where}: "
           f"{time.perf_counter() - t:.1f} s + compile {compile_s:.1f} s")
-    return [h._replace(stochastic_return=r_s[:, e], deterministic_return=r_d[:, e])
-            for e, h in enumerate(history)], compile_s
+    return filled(), compile_s, earlier_s
+
+
+class EvaluationInterrupted(Exception):
+    """A signal stopped a deferred evaluation between two of its rollouts; the returns of `done` of its `total`
+    points are saved (`load_saved_returns`), and a resume rolls out only the rest."""
+
+    def __init__(self, signum: int, done: int, total: int):
+        super().__init__(f"signal {signum} after {done} of {total} evaluation points")
+        self.signum, self.done, self.total = signum, done, total
+
+
+def load_saved_returns(saved_dir: str, num_seeds: int) -> tuple[dict, float]:
+    """({point: (stochastic [seeds], deterministic [seeds])}, seconds their rollouts took) from the
+    `returns-*.npz` files an interrupted deferred evaluation left in `saved_dir`; a file that cannot be read
+    or does not fit the run is skipped (its points are rolled out again)."""
+    import glob
+
+    returns, seconds = {}, 0.0
+    for path in sorted(glob.glob(os.path.join(saved_dir, "returns-*.npz"))):
+        try:
+            with np.load(path) as z:
+                points, r_s, r_d, t = z["points"], z["stochastic"], z["deterministic"], float(z["seconds"])
+            if r_s.shape != r_d.shape or r_s.shape != (num_seeds, len(points)):
+                raise ValueError(f"returns of shape {r_s.shape} for {len(points)} points and {num_seeds} seeds")
+        except Exception as e:  # written atomically, so only a foreign or stale file lands here
+            print(f"warning: ignoring {path} ({e}); its evaluation points are rolled out again", file=sys.stderr)
+            continue
+        returns.update({int(e): (r_s[:, j], r_d[:, j]) for j, e in enumerate(points)})
+        seconds += t
+    return returns, seconds
 
 
 CSV_NAMES = {"stochastic_return": "return_stochastic", "deterministic_return": "return_deterministic"}

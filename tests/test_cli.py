@@ -336,8 +336,29 @@ def test_deferred_eval_cli_fills_every_evaluation_and_survives_resume(tmp_path, 
     assert sorted(p.name for p in (cut / "eval_snapshots").iterdir()) == ["00000.msgpack", "00001.msgpack"]
     assert sorted(p.name for p in (cut / "eval_policies").iterdir()) == ["00000.msgpack", "00001.msgpack"]
     monkeypatch.setattr(common, "CPU_DEFERRED_EVAL_ENVS", 4)  # one point (2 seeds x 2 episodes) per rollout
-    assert run("onail", "", ["--resume", str(cut)]) == 0  # reads the saved snapshots back
-    assert "in 3 rollouts of 1 points" in capsys.readouterr().out
+
+    class StopOnceAPointIsEvaluated(StopAfterFirstChunk):  # as if SIGTERM arrived during the deferred rollouts
+        @property
+        def signum(self):
+            return 15 if list((cut / "eval_snapshots").glob("returns-*.npz")) else None
+
+    with monkeypatch.context() as m:
+        m.setattr(common, "_StopFlag", StopOnceAPointIsEvaluated)
+        capsys.readouterr()
+        assert run("onail", "", ["--resume", str(cut)]) == 130  # trains the last chunk, then stops mid-evaluation
+    assert "during the deferred evaluation, after 1 of its 3 points" in capsys.readouterr().err
+    assert not (cut / "summary.json").exists()
+    assert [p.name for p in (cut / "eval_snapshots").glob("returns-*.npz")] == ["returns-00000-00000.npz"]
+    assert run("onail", "", ["--resume", str(cut)]) == 0  # reads the saved snapshots and returns back
+    printed = capsys.readouterr().out
+    assert "2 of 3 evaluation points left" in printed and "in 2 rollouts of 1 points" in printed
+    assert (cut / "metrics.csv").read_text() == (late / "metrics.csv").read_text()
+    # a fresh run over it (--overwrite) must not take an earlier run's saved returns for its own
+    (cut / "eval_snapshots").mkdir()
+    zeros = np.zeros((2, 3))
+    np.savez(cut / "eval_snapshots" / "returns-00000-00002.npz", points=np.arange(3), stochastic=zeros,
+             deterministic=zeros, seconds=1.0)
+    assert run("onail", "", [f"--output-dir={cut}", "--overwrite"] + flags) == 0
     assert (cut / "metrics.csv").read_text() == (late / "metrics.csv").read_text()
 
     # --keep-eval-policies (kept through the resume): every point's policy, loadable as policy.msgpack is
