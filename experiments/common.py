@@ -632,7 +632,7 @@ def drive(algorithm: str, args, argv, setup) -> int:
         if deferred:  # resumable by one process only: every process must roll out the same points
             alone = jax.process_count() == 1
             history, eval_compile_s, earlier_eval_s = evaluate_snapshots(
-                program, snapshots, history, mesh, data, snap_dir if alone else None, is_main, stop if alone else None)
+                program, snapshots, history, mesh, data, snap_dir if alone else None, stop if alone else None)
     except EvaluationInterrupted as e:
         print(f"\ninterrupted (signal {e.signum}) during the deferred evaluation, after {e.done} of its {e.total} "
               f"points; their returns are saved. Resume with: python -m experiments.{algorithm} --resume {out}",
@@ -682,13 +682,13 @@ def progress_loss(m) -> dict:
 CPU_DEFERRED_EVAL_ENVS = 400
 
 
-def evaluate_snapshots(program, snapshots, history, mesh, data, saved_dir=None, is_main=True, stop=None):
+def evaluate_snapshots(program, snapshots, history, mesh, data, saved_dir=None, stop=None):
     """Fill the returns of every evaluation point (NaN under `deferred_eval`) from batched rollouts of their
     policies: [seeds, points] environments at once (on a CPU, groups of points of at most
     CPU_DEFERRED_EVAL_ENVS environments, all run by one compiled program). `data` is the seeds' data as
     `seed_inputs` gives it.
 
-    With `saved_dir`, each group's returns are written there as it finishes and the points whose returns are
+    With `saved_dir` (a run of one process), each group's returns are written there as it finishes and the points whose returns are
     already there are not rolled out again, so a run killed during a long CPU evaluation resumes it; with
     `stop` (a `_StopFlag`), a signal between two groups raises `EvaluationInterrupted`."""
     from nail_jax import sharding as sh
@@ -725,7 +725,7 @@ def evaluate_snapshots(program, snapshots, history, mesh, data, saved_dir=None, 
         r_s, r_d = (np.asarray(x)[:, :len(todo) - g * group] for x in compiled(*group_args(g), data))
         points = todo[g * group:(g + 1) * group]
         returns.update({e: (r_s[:, j], r_d[:, j]) for j, e in enumerate(points)})
-        if saved_dir is not None and is_main and n_groups > 1:
+        if saved_dir is not None and n_groups > 1:
             nio.atomic_write(os.path.join(saved_dir, f"returns-{points[0]:05d}-{points[-1]:05d}.npz"),
                              lambda f: np.savez(f, points=np.asarray(points), stochastic=r_s, deterministic=r_d,
                                                 seconds=time.perf_counter() - t_g))
