@@ -688,9 +688,10 @@ def evaluate_snapshots(program, snapshots, history, mesh, data, saved_dir=None, 
     CPU_DEFERRED_EVAL_ENVS environments, all run by one compiled program). `data` is the seeds' data as
     `seed_inputs` gives it.
 
-    With `saved_dir` (a run of one process), each group's returns are written there as it finishes and the points whose returns are
-    already there are not rolled out again, so a run killed during a long CPU evaluation resumes it; with
-    `stop` (a `_StopFlag`), a signal between two groups raises `EvaluationInterrupted`."""
+    With `saved_dir` (a run of one process), each group's returns are written there as it finishes and the
+    points whose returns are already there are not rolled out again, so a run killed during a long CPU
+    evaluation resumes it; with `stop` (a `_StopFlag`), a signal between two groups raises
+    `EvaluationInterrupted`."""
     from nail_jax import sharding as sh
     from nail_jax.deferred import evaluate_points
 
