@@ -43,3 +43,16 @@ import jax  # noqa: E402
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs",
                   float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+
+
+import pytest  # noqa: E402
+
+
+@pytest.hookimpl(optionalhook=True)  # pytest-xdist's hook; without xdist, -n does not exist
+def pytest_xdist_auto_num_workers(config):
+    """`-n auto` (README's test command) starts one worker more than the cores this process may use. Each
+    test's time is mostly compiling, and a worker leaves its core idle between compiles (process starts,
+    subprocesses' imports, file I/O): on 2 cores with an empty compilation cache the suite took 8 min 48 s
+    with 3 workers against 10 min 49 s with 2 (`python -m pytest -q -n 2`, then `-n 3`, on quiet cores)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return cores + 1
