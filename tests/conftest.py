@@ -2,6 +2,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 # Tests run on the CPU; keep XLA from grabbing all cores' worth of threads per process.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
@@ -43,9 +45,6 @@ import jax  # noqa: E402
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs",
                   float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
-
-
-import pytest  # noqa: E402
 
 
 @pytest.hookimpl(optionalhook=True)  # pytest-xdist's hook; without xdist, -n does not exist
