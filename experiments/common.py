@@ -843,9 +843,11 @@ def save_run_policy(path: str, exp: Experiment, params, normalizer) -> None:
     """policy.msgpack's format: a run's policy parameters (leaves [seeds, ...]) with the normaliser that
     standardises their states, readable by `nail_jax.io.load_policy`."""
     policy = exp.program.algorithm.policy
+    # An online run with absorbing states trained its policy on (obs, indicator); the reader appends the 0.
+    absorbing = {"absorbing": True} if getattr(exp.program.config, "absorbing", False) else {}
     nio.save_policy(path, params, normalizer, policy.act_dim, policy.hidden,
                     {"num_seeds": int(jax.tree.leaves(params)[0].shape[0]), "env": exp.env_name,
-                     "log_std_max": float(policy.log_std_max)})
+                     "log_std_max": float(policy.log_std_max), **absorbing})
 
 
 def save_eval_policy(out: str, i: int, exp: Experiment, members: list, params, is_main: bool = True) -> None:

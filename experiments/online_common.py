@@ -67,6 +67,9 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--fixed-horizon", action="store_true",
                    help="train in environments without early termination (episodes end only at the time limit), "
                         "so that a negative learned reward cannot be escaped by falling; evaluation keeps it")
+    p.add_argument("--absorbing", action="store_true",
+                   help="DAC's absorbing states instead: termination stays, a terminal transition of the agent or "
+                        "the expert leads into an absorbing state, and the discriminator learns its reward")
     if algorithm != "gail":
         p.add_argument("--entropy-floor", type=_entropy_floor, default="auto" if algorithm == "nail" else "none",
                        help="keep the policy's entropy above this many nats with a tuned multiplier on -log pi: a "
@@ -114,7 +117,8 @@ def make_config(algorithm: str, args, env_name: str, ds, act_dim: int) -> online
         disentangled=getattr(args, "disentangled", False), iterations=iterations,
         rollout_length=args.rollout_length,
         warmup_steps=args.rollout_length if args.warmup_steps is None else args.warmup_steps, bc_steps=args.bc_steps,
-        fixed_horizon=args.fixed_horizon, entropy_floor=-float(act_dim) if floor == "auto" else floor,
+        fixed_horizon=args.fixed_horizon, absorbing=args.absorbing,
+        entropy_floor=-float(act_dim) if floor == "auto" else floor,
         disc_steps=args.disc_steps, disc_window=args.disc_window,
         kl_weight=getattr(args, "kl_weight", _ONLINE.kl_weight),
         disc_batch_size=args.batch_size, disc_lr=args.disc_lr, disc_hidden=tuple(args.hidden),

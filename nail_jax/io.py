@@ -124,7 +124,12 @@ def read_policy(path: str, seed_index: int | None = None) -> SavedPolicy:
         params = jax.tree.map(lambda x: x[i], params)
     network = networks.TanhGaussianPolicy(meta["act_dim"], tuple(meta["hidden"]),
                                           log_std_max=meta.get("log_std_max", 0.0))
-    return SavedPolicy(network, params, np.asarray(payload["obs_mean"]), np.asarray(payload["obs_std"]))
+    mean, std = np.asarray(payload["obs_mean"]), np.asarray(payload["obs_std"])
+    if meta.get("absorbing"):  # trained on (obs, indicator): raw observations in, the real states' 0 appended
+        from nail_jax.rl.absorbing import OnRealStates
+
+        network, mean, std = OnRealStates(network), mean[:-1], std[:-1]
+    return SavedPolicy(network, params, mean, std)
 
 
 def load_policy(path: str, seed_index: int | None = None) -> Callable:

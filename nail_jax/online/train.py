@@ -33,6 +33,7 @@ from nail_jax.offline import bc as bc_lib
 from nail_jax.online import observations as obs_lib
 from nail_jax.online.reward_models import RewardModel, Samples, make_reward_model
 from nail_jax.precision import with_matmul_precision
+from nail_jax.rl import absorbing as absorbing_lib
 from nail_jax.rl import replay
 from nail_jax.rl import sac as sac_lib
 from nail_jax.rl.vec_env import Transition
@@ -60,6 +61,11 @@ class OnlineConfig:
     # Train in `envs.WithoutTermination(env)`: episodes end only at `episode_length`, so a negative learned
     # reward cannot be escaped by ending the episode. Evaluation still runs `env` itself, termination and all.
     fixed_horizon: bool = False
+    # DAC's absorbing states instead (nail_jax.rl.absorbing): termination stays, every observation gains an
+    # absorbing indicator, a terminal transition of the agent or the expert leads into the absorbing state s_a,
+    # which loops onto itself, and the discriminator learns the reward of being absorbed like any other. The
+    # policy (and its saved file) takes (obs, 0); `nail_jax.load_policy` appends the 0 itself.
+    absorbing: bool = False
     # NAIL / AIRL: keep the policy's entropy above this level with a tuned multiplier on -log pi (None: off).
     # NAIL's policy step regularises only towards pi~ (KL(pi || pi~)); the entropy is held up by the -log pi~
     # inside log q/p~, which an unstructured classifier stops representing once pi~ narrows, and then the
@@ -170,6 +176,10 @@ def check_config(config: OnlineConfig) -> None:
                                    f"{config.algorithm} has no pi~ prior in its policy step)", config.kl_weight,
                                    "drop kl_weight or use algorithm='nail'"))
     hyperparameters.check_divides(config.iterations, config.eval_every)
+    if config.absorbing and config.fixed_horizon:
+        raise ConfigError(describe("absorbing", "False when fixed_horizon is set (two remedies for the same bias: "
+                                   "fixed_horizon removes termination, absorbing states price it)", True,
+                                   "choose one of absorbing and fixed_horizon"))
 
 
 def expert_data(dataset: data_lib.Dataset, act_dim: int) -> ExpertData:
@@ -181,6 +191,15 @@ def expert_data(dataset: data_lib.Dataset, act_dim: int) -> ExpertData:
     action = jnp.full((t.obs.shape[0], act_dim), jnp.nan) if t.action is None else f32(t.action)
     return ExpertData(f32(t.obs), action, f32(t.next_obs), jnp.asarray(t.terminated, bool),
                       f32(norm.mean), f32(norm.std))
+
+
+def with_absorbing(d: ExpertData) -> ExpertData:
+    """The demonstrations in DAC's observation space (nail_jax.rl.absorbing): states flagged as real, each
+    terminal s' replaced by s_a, nothing terminated; the indicator is standardised by mean 0 and std 1."""
+    flag = absorbing_lib.with_flag
+    d = d._replace(obs=flag(d.obs), next_obs=flag(d.next_obs), obs_mean=flag(d.obs_mean),
+                   obs_std=jnp.concatenate([d.obs_std, jnp.ones(1, d.obs_std.dtype)]))
+    return absorbing_lib.into_absorbing(d)
 
 
 class OnlineProgram(NamedTuple):
@@ -225,6 +244,11 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
     needs_actions = obs_model.uses_action or config.algorithm == "airl" or (config.bc_steps > 0 and not transfer)
     data_lib.validate(demos, env.observation_size, env.action_size, "demonstrations", require_actions=needs_actions)
     d = expert_data(demos, env.action_size)
+    # With absorbing states both the learner and the evaluation see (obs, indicator); the expert's self-loops
+    # join its minibatches at the rate of one per terminal transition, as the agent's do (mix_self_loops).
+    expert_absorbing = int(d.terminated.sum()) if config.absorbing else 0
+    if config.absorbing:
+        env, d = absorbing_lib.WithAbsorbingIndicator(env), with_absorbing(d)
     obs_dim, act_dim = env.observation_size, env.action_size
     policy = networks.rl_policy(config.sac, act_dim)
     model = make_reward_model(config.algorithm, config.estimator, obs_model, policy, d.obs_mean, d.obs_std,
@@ -240,7 +264,7 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
                                    config.entropy_floor, "set sac.target_entropy instead"))
     sac_cfg = dataclasses.replace(config.sac, episode_length=config.episode_length,
                                   updates_per_iteration=config.policy_steps, fixed_alpha=alpha,
-                                  entropy_floor=config.entropy_floor)
+                                  entropy_floor=config.entropy_floor, absorbing=config.absorbing)
     reward_of = model.transfer_reward if transfer else model.reward
 
     def reward_fn(b: Transition, aux):
@@ -289,11 +313,18 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
         disc_params, disc_state, pi_tilde = carry.disc_params, carry.disc_opt, carry.pi_tilde_params
         B = config.disc_batch_size
         window = config.disc_window * config.env_steps_per_iteration  # the fresh segment is the newest rows
+        if config.absorbing:  # the window's rows into s_a, for its self-loops' share of the agent minibatches
+            recent, valid = replay.recent(s.buffer, window)
+            window_absorbing, window_rows = absorbing_lib.count_absorbing(recent.next_obs, valid), valid.sum()
 
         def disc_loss(p, k):
             k_e, k_a, k_gp = jax.random.split(k, 3)
             a = replay.sample_recent(s.buffer, k_a, B, window)  # window 1: the same draws as from `agent`
-            return model.loss(p, _sample(dd, k_e, B), _samples(a), pi_tilde, k_gp)
+            e = _sample(dd, k_e, B)
+            if config.absorbing:
+                e = absorbing_lib.mix_self_loops(e, jax.random.fold_in(k_e, 1), expert_absorbing, dd.obs.shape[0])
+                a = absorbing_lib.mix_self_loops(a, jax.random.fold_in(k_a, 1), window_absorbing, window_rows)
+            return model.loss(p, e, _samples(a), pi_tilde, k_gp)
 
         if transfer:
             before = after = acc = nan

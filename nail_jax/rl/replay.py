@@ -54,3 +54,11 @@ def sample_recent(buf: ReplayBuffer, key: Array, batch_size: int, rows: Array | 
     rows = jnp.clip(rows, 1, jnp.maximum(buf.size, 1))
     idx = (buf.ptr - rows + jax.random.randint(key, (batch_size,), 0, rows)) % buf.capacity
     return jax.tree.map(lambda d: d[idx], buf.data)
+
+
+def recent(buf: ReplayBuffer, rows: int) -> tuple[Any, Array]:
+    """The `rows` rows written last (oldest first) and a mask [rows] of those that hold data: while fewer
+    are stored, the first rows - size are left out, as `sample_recent` clips its window."""
+    j = jnp.arange(rows)
+    data = jax.tree.map(lambda d: d[(buf.ptr - rows + j) % buf.capacity], buf.data)
+    return data, j >= rows - jnp.minimum(rows, buf.size)

@@ -19,7 +19,7 @@ from flax import struct
 
 from nail_jax import distributions, hyperparameters, networks
 from nail_jax.errors import ConfigError, describe
-from nail_jax.rl import replay
+from nail_jax.rl import absorbing, replay
 from nail_jax.rl.vec_env import Transition, VecEnvState, make_vec_env
 
 Array = jax.Array
@@ -51,6 +51,10 @@ class SACConfig:
     entropy_floor: float | None = None
     reward_scale: float = 1.0
     log_std_max: float = 2.0
+    # DAC's absorbing states (nail_jax.rl.absorbing): `env` observes (obs, indicator), terminal transitions are
+    # stored as transitions into s_a and bootstrap from it, and minibatches hold s_a's self-loops at the rate
+    # of one per stored absorbing transition. For learned rewards that must price the end of an episode.
+    absorbing: bool = False
 
 
 @struct.dataclass
@@ -128,12 +132,16 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
         else:
             actions = distributions.sample(k_act, *policy.apply(state.policy_params, obs))[0]
         env, trans = vec_step(state.env, actions)
+        if config.absorbing:
+            trans = absorbing.into_absorbing(trans)
         return state.replace(env=env, buffer=replay.add(state.buffer, trans), key=k_next,
                              env_steps=state.env_steps + config.num_envs), trans
 
-    def one_update(state: SACState, key: Array, aux):
+    def one_update(state: SACState, key: Array, aux, num_absorbing):
         k_batch, k_next, k_pi = jax.random.split(key, 3)
         b: Transition = replay.sample(state.buffer, k_batch, config.batch_size)
+        if config.absorbing:  # a key of its own only here: without absorbing states every draw stays as it was
+            b = absorbing.mix_self_loops(b, jax.random.fold_in(k_batch, 1), num_absorbing, state.buffer.size)
         reward = b.reward if reward_fn is None else reward_fn(b, aux)
         reward = config.reward_scale * reward
         # alpha weighs [log pi - log pi~]; beta, the entropy floor's multiplier, an extra log pi
@@ -184,7 +192,9 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
         """`updates_per_iteration` gradient steps on minibatches from the buffer; mean metrics."""
         k_upd, k_next = jax.random.split(state.key)
         state = state.replace(key=k_next)
-        state, ms = jax.lax.scan(lambda s, k: one_update(s, k, aux), state,
+        # The buffer does not change during the updates; rows not yet written are zeros, never s_a.
+        n_abs = absorbing.count_absorbing(state.buffer.data.next_obs) if config.absorbing else None
+        state, ms = jax.lax.scan(lambda s, k: one_update(s, k, aux, n_abs), state,
                                  jax.random.split(k_upd, config.updates_per_iteration))
         return state, jax.tree.map(jnp.mean, ms)
 
