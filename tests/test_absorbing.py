@@ -119,3 +119,47 @@ def test_a_saved_absorbing_policy_takes_raw_observations(tmp_path):
     np.testing.assert_allclose(nj.load_policy(path)(obs), expected, rtol=1e-6)
     net, _, m, s = nio.read_policy(path)
     assert m.shape == (3,) and s.shape == (3,) and net.act_dim == 2
+
+
+def test_the_absorbing_state_has_one_action_at_no_log_prob_cost():
+    """single_action zeroes the rows at s_a (actions and log-probs alike), real_mean averages over the rest,
+    and the reward models' log pi~ is 0 at s_a and the tanh-Gaussian's log-prob elsewhere."""
+    obs = jnp.array([[1.0, 2.0, 0.0], [0.0, 0.0, 1.0], [3.0, 4.0, 0.0]])
+    np.testing.assert_array_equal(absorbing.single_action(obs, jnp.array([[0.5, -0.5]] * 3)),
+                                  [[0.5, -0.5], [0.0, 0.0], [0.5, -0.5]])
+    np.testing.assert_array_equal(absorbing.single_action(obs, jnp.array([7.0, 8.0, 9.0])), [7.0, 0.0, 9.0])
+    assert float(absorbing.real_mean(obs, jnp.array([1.0, 100.0, 3.0]))) == 2.0
+    assert float(absorbing.real_mean(obs[1:2], jnp.array([100.0]))) == 0.0
+    policy = networks.TanhGaussianPolicy(2, (8,))
+    pp = policy.init(jax.random.key(0), obs)
+    action = jnp.full((3, 2), 0.3)
+    expected = np.asarray(nj.distributions.log_prob(action, *policy.apply(pp, obs)))
+    obs_model = online.observations.make_observation("state_action")
+    for flag in (False, True):
+        model = online.reward_models.make_reward_model("nail", "bce", obs_model, policy, jnp.zeros(3), jnp.ones(3),
+                                                       3, 2, hidden=(8,), absorbing=flag)
+        got = np.asarray(model.log_prior(pp, obs, action))
+        np.testing.assert_allclose(got[[0, 2]], expected[[0, 2]], rtol=1e-6)
+        assert got[1] == (0.0 if flag else expected[1])
+
+
+def test_sac_bootstraps_from_the_zero_action_at_the_absorbing_state_and_does_not_train_the_policy_there():
+    """A buffer of s_a's self-loops only, reward 1, gamma 0.5 and a log-prior of 100 everywhere: the soft Q
+    target at s_a is r + gamma Q'(s_a, 0) with no log-prob term, so Q(s_a, 0) settles at 1 / (1 - 0.5) = 2
+    (with the log-probs it would be near -100), and the policy, which has no choice at s_a, is not updated."""
+    env = absorbing.WithAbsorbingIndicator(CounterEnv(end=3))
+    cfg = SACConfig(num_envs=2, batch_size=16, buffer_size=32, hidden=(16,), gamma=0.5, tau=1.0, critic_lr=1e-2,
+                    fixed_alpha=1.0, updates_per_iteration=400, absorbing=True)
+    sac = nj.rl.sac.make_sac(cfg, env, reward_fn=lambda b, aux: jnp.ones(b.obs.shape[0]),
+                             log_prior_fn=lambda obs, a, aux: jnp.full(obs.shape[0], 100.0))
+    state = sac.init(jax.random.key(0))
+    s_a = jnp.broadcast_to(absorbing.absorbing_state(2), (32, 2))
+    loops = Transition(s_a, jnp.zeros((32, 1)), jnp.zeros(32), s_a, jnp.zeros(32, bool), jnp.zeros(32, bool))
+    state = state.replace(buffer=replay.add(state.buffer, loops))
+    new, m = jax.jit(sac.update)(state)
+    critic = networks.QCritic(tuple(cfg.hidden))
+    q = jax.vmap(critic.apply, in_axes=(0, None, None))(new.q_params, s_a[:1], jnp.zeros((1, 1)))
+    np.testing.assert_allclose(np.asarray(q), 2.0, atol=0.05)
+    for a, b in zip(jax.tree.leaves(new.policy_params), jax.tree.leaves(state.policy_params)):
+        np.testing.assert_array_equal(a, b)
+    assert float(m["entropy"]) == 0.0  # no real state in any minibatch

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 from nail_jax import distributions, losses, networks
 from nail_jax.errors import ConfigError, describe
 from nail_jax.online.observations import Observation
+from nail_jax.rl import absorbing as absorbing_lib
 
 Array = jax.Array
 
@@ -80,14 +81,17 @@ def check(algorithm: str, estimator: str, disentangled: bool) -> None:
 def make_reward_model(algorithm: str, estimator: str, observation: Observation, policy: networks.TanhGaussianPolicy,
                       obs_mean: Array, obs_std: Array, obs_dim: int, act_dim: int, hidden=(256, 256),
                       gamma: float = 0.99, disentangled: bool = False,
-                      gradient_penalty_weight: float = 0.0) -> RewardModel:
+                      gradient_penalty_weight: float = 0.0, absorbing: bool = False) -> RewardModel:
     """The reward model of `algorithm` (see the module table). The discriminator sees states standardised
-    with the expert statistics (obs_mean, obs_std [S]); pi~ sees raw states, as the policy does."""
+    with the expert statistics (obs_mean, obs_std [S]); pi~ sees raw states, as the policy does. With
+    `absorbing`, states carry DAC's indicator (nail_jax.rl.absorbing) and log pi~ is 0 at the absorbing
+    state, whose one action is chosen with probability 1 (in AIRL's logits and NAIL's r_lb alike)."""
     check(algorithm, estimator, disentangled)
     norm = lambda s: (s - obs_mean) / obs_std
 
     def log_prior(pi_tilde_params, obs: Array, action: Array) -> Array:
-        return distributions.log_prob(action, *policy.apply(pi_tilde_params, obs))
+        lp = distributions.log_prob(action, *policy.apply(pi_tilde_params, obs))
+        return absorbing_lib.single_action(obs, lp) if absorbing else lp
 
     def log_pi_tilde(pi_tilde_params, b: Samples) -> Array:
         return log_prior(pi_tilde_params, b.obs, b.action)

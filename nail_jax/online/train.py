@@ -253,7 +253,7 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
     policy = networks.rl_policy(config.sac, act_dim)
     model = make_reward_model(config.algorithm, config.estimator, obs_model, policy, d.obs_mean, d.obs_std,
                               obs_dim, act_dim, config.disc_hidden, config.sac.gamma, config.disentangled,
-                              config.gradient_penalty_weight)
+                              config.gradient_penalty_weight, config.absorbing)
     # NAIL and AIRL solve the entropy-regularised problem E[r - log pi] exactly (alpha = 1); GAIL tunes alpha.
     # NAIL's alpha weighs log pi - log pi~, i.e. KL(pi || pi~), so kl_weight is its alpha.
     alpha = config.sac.fixed_alpha if model.entropy_alpha is None else model.entropy_alpha

@@ -6,7 +6,10 @@ AIRL's nu_bar, NAIL's r_lb) and punishes it wherever it is positive. DAC makes t
 every observation gains a trailing indicator (0 for real states), a terminal transition leads to the
 absorbing state s_a = (0, ..., 0, 1) and bootstraps from it, and s_a loops onto itself under the zero
 action. The discriminator sees the expert's and the agent's absorbing transitions, so the reward of being
-absorbed, r(s_a, 0), is learned like any other, and Q(s_a, .) = r(s_a, 0) / (1 - gamma) follows from it.
+absorbed, r(s_a, 0), is learned like any other, and Q(s_a, 0) = r(s_a, 0) / (1 - gamma) follows from it.
+s_a's only action is the zero action: the critic bootstraps from Q(s_a, 0), log pi and log pi~ count 0 there,
+and the policy is not trained at s_a (`single_action`, `real_mean`; DAC's code masks its target action and
+its actor loss the same way).
 
 DAC stores one self-loop (s_a, 0, s_a) per terminal transition. Every self-loop is the same row, so rather
 than storing them, `mix_self_loops` puts them into a minibatch at the rate they would be drawn from a
@@ -63,6 +66,22 @@ def mix_self_loops(rows: Rows, key: Array, num_absorbing: Array, num_rows: Array
         return jnp.where(loop.reshape((n,) + (1,) * (x.ndim - 1)), fill, x)
 
     return type(rows)(*(put(name, getattr(rows, name)) for name in rows._fields))
+
+
+def single_action(obs: Array, x: Array) -> Array:
+    """x [B, ...] with its rows at s_a (where obs [B, S + 1] is absorbing) set to 0. s_a offers one action, the
+    zero action (DAC), so there an action is 0 and its log-probability under any policy (log pi, log pi~) is 0:
+    nothing is chosen at s_a and nothing is charged for a choice. Without this the tanh-Gaussian's density at
+    0 would enter the rewards and soft Q targets at s_a and could grow without bound as the policy narrows."""
+    hit = is_absorbing(obs)
+    return jnp.where(hit.reshape(hit.shape + (1,) * (x.ndim - hit.ndim)), jnp.zeros_like(x), x)
+
+
+def real_mean(obs: Array, x: Array) -> Array:
+    """The mean of x [B] over the rows whose obs [B, S + 1] is a real state, not s_a (0 if there are none):
+    the policy acts, and is trained and its entropy measured, only where it has a choice (DAC)."""
+    w = 1.0 - is_absorbing(obs).astype(x.dtype)
+    return jnp.sum(w * x) / jnp.maximum(jnp.sum(w), 1.0)
 
 
 def count_absorbing(next_obs: Array, valid: Array | None = None) -> Array:

@@ -153,9 +153,11 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
 
         # critic: r + gamma (1 - terminated) (min Q'(s', a') - penalty(s', a')), a' ~ pi
         a_next, _, logp_next = distributions.sample(k_next, *policy.apply(state.policy_params, b.next_obs))
+        pen_next = penalty(b.next_obs, a_next, logp_next)
+        if config.absorbing:  # from s_a only its zero action, at no log-prob cost: Q'(s_a, 0)
+            a_next, pen_next = (absorbing.single_action(b.next_obs, x) for x in (a_next, pen_next))
         q_next = jnp.min(q_apply(state.target_q_params, b.next_obs, a_next), axis=0)
-        target = reward + config.gamma * (1.0 - b.terminated.astype(jnp.float32)) * (
-            q_next - penalty(b.next_obs, a_next, logp_next))
+        target = reward + config.gamma * (1.0 - b.terminated.astype(jnp.float32)) * (q_next - pen_next)
         target = jax.lax.stop_gradient(target)
 
         def q_loss(qp):
@@ -166,10 +168,13 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
         upd, q_opt_state = q_opt.update(qg, state.q_opt, state.q_params)
         q_params = optax.apply_updates(state.q_params, upd)
 
+        # the policy has no choice at s_a, so its rows there train nothing and say nothing of its entropy
+        mean = (lambda x: absorbing.real_mean(b.obs, x)) if config.absorbing else jnp.mean
+
         def pi_loss(pp):
             a, _, logp = distributions.sample(k_pi, *policy.apply(pp, b.obs))
             q = jnp.min(q_apply(q_params, b.obs, a), axis=0)
-            return jnp.mean(penalty(b.obs, a, logp) - q), logp
+            return mean(penalty(b.obs, a, logp) - q), logp
 
         (pl, logp), pg = jax.value_and_grad(pi_loss, has_aux=True)(state.policy_params)
         upd, pi_opt_state = pi_opt.update(pg, state.policy_opt, state.policy_params)
@@ -177,7 +182,7 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
 
         log_alpha, alpha_opt_state = state.log_alpha, state.alpha_opt
         if tuned:
-            entropy_gap = jax.lax.stop_gradient(jnp.mean(logp) + target_entropy)
+            entropy_gap = jax.lax.stop_gradient(mean(logp) + target_entropy)
             ag = -entropy_gap  # d/dlog_alpha of -log_alpha * (log pi + target_entropy)
             upd, alpha_opt_state = a_opt.update(ag, state.alpha_opt, state.log_alpha)
             log_alpha = optax.apply_updates(state.log_alpha, upd)
@@ -186,7 +191,7 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
         new = state.replace(policy_params=policy_params, policy_opt=pi_opt_state, q_params=q_params, q_opt=q_opt_state,
                             target_q_params=target_q, log_alpha=log_alpha, alpha_opt=alpha_opt_state)
         # "alpha": the whole weight on -log pi (alpha + beta with an entropy floor)
-        return new, {"q_loss": ql, "pi_loss": pl, "alpha": alpha + beta, "entropy": -jnp.mean(logp)}
+        return new, {"q_loss": ql, "pi_loss": pl, "alpha": alpha + beta, "entropy": -mean(logp)}
 
     def update(state: SACState, aux=None) -> tuple[SACState, dict]:
         """`updates_per_iteration` gradient steps on minibatches from the buffer; mean metrics."""
