@@ -146,7 +146,7 @@ def test_the_absorbing_state_has_one_action_at_no_log_prob_cost():
 def test_sac_bootstraps_from_the_zero_action_at_the_absorbing_state_and_does_not_train_the_policy_there():
     """A buffer of s_a's self-loops only, reward 1, gamma 0.5 and a log-prior of 100 everywhere: the soft Q
     target at s_a is r + gamma Q'(s_a, 0) with no log-prob term, so Q(s_a, 0) settles at 1 / (1 - 0.5) = 2
-    (with the log-probs it would be near -100), and the policy, which has no choice at s_a, is not updated."""
+    (with the log-prob terms it would be near 100), and the policy, which has no choice at s_a, is not updated."""
     env = absorbing.WithAbsorbingIndicator(CounterEnv(end=3))
     cfg = SACConfig(num_envs=2, batch_size=16, buffer_size=32, hidden=(16,), gamma=0.5, tau=1.0, critic_lr=1e-2,
                     fixed_alpha=1.0, updates_per_iteration=400, absorbing=True)
