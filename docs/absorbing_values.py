@@ -9,7 +9,7 @@ GAIL's reward: the one SAC trained on) and the critic's min(Q1, Q2) on
 - the self-loop (s_a, 0, s_a), whose value r(s_a, 0) / (1 - gamma) every fall leads into;
 - the agent's last ROWS (default 10,000) stored transitions: those into s_a (falls) and the others;
 - the expert's transitions: those into s_a and the others.
-docs/online.md's ant run uses it: is falling priced above or below staying up? (CPU, about 3 minutes.)
+docs/online.md's ant run uses it: is falling priced above or below staying up? (CPU, about 35 s for a 1M-row buffer.)
 """
 import sys
 
