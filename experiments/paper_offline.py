@@ -220,6 +220,16 @@ def _curves(run_dir: str):
     return m["x_seeds"].mean(0), m["values"]
 
 
+def _expert_return(rows: list[dict]) -> float | None:
+    """The expert's mean return that one environment's runs normalise by (from the first run record that
+    has one), or None where only carried-forward rows are left."""
+    for r in rows:
+        if r["path"] is not None:
+            with open(os.path.join(r["path"], "summary.json")) as f:
+                return json.load(f).get("expert_return")
+    return None
+
+
 def verdict(a: tuple[float, float], b: tuple[float, float]) -> str:
     """'wins' / 'loses' when the 95% intervals (mean, half-width) of a and b do not overlap, else 'ties'."""
     if a[0] - a[1] > b[0] + b[1]:
@@ -256,21 +266,27 @@ def report(root: str, out: str) -> None:
     for env in envs:
         ks = sorted({r["num_demos"] for r in rows if r["env"] == env})
         fig, axes = nj.plotting.pyplot().subplots(1, len(ks), figsize=(4.5 * len(ks), 3.5), dpi=100, squeeze=False)
+        expert = _expert_return([r for r in rows if r["env"] == env])
         for ax, k in zip(axes[0], ks):
             sel = [r for r in rows if r["env"] == env and r["num_demos"] == k]
             for r in sel:
                 if r["algorithm"] == "bc":  # summary.json's final mean and CI: mean_ci95 of the last evaluation
                     m, h = r["final_return_mean"], r["final_return_ci95"]
                     ax.axhspan(m - h, m + h, color="C2", alpha=0.3, label="BC 95% CI")
+                    ax.axhline(m, color="C2", lw=1)
                     continue
                 if r["path"] is None:  # carried forward from an earlier report: no curves left to draw
                     continue
                 color = {"onail": "C0", "valuedice": "C1"}[r["algorithm"]]
                 ls = ":" if r["variant"] == "few-updates" else "-"
+                label = {"onail": "O-NAIL", "valuedice": "ValueDice"}[r["algorithm"]] + (
+                    " (1/5 updates)" if ls == ":" else "")
                 X, R = _curves(r["path"])
-                for i, y in enumerate(R):
-                    label = (f"{r['algorithm']}" + (" (1/5 updates)" if ls == ":" else "")) if i == 0 else None
-                    ax.plot(X, y, color=color, lw=0.7, ls=ls, alpha=0.7, label=label)
+                for y in R:  # the paper's thin line per seed, faint so that the means read at a glance
+                    ax.plot(X, y, color=color, lw=0.5, ls=ls, alpha=0.3)
+                ax.plot(X, R.mean(0), color=color, lw=2, ls=ls, label=f"{label}, mean of {len(R)} seeds")
+            if expert is not None:
+                ax.axhline(expert, color="k", ls="--", lw=1, label="expert")
             ax.set_title(f"{env}, {k} demo" + ("s" if k != 1 else ""))
             ax.set_xlabel("gradient steps")
             ax.set_ylabel("return (stochastic)")
