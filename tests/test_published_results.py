@@ -127,3 +127,20 @@ def test_readme_table_quotes_the_report():
                 assert _number(quoted) == pytest.approx(row["normalized_score"], abs=5e-4 + 1e-9), (env, method, demos)
                 checked += 1
     assert checked == 32
+
+
+def test_counts_of_configurations_run_match_the_report():
+    """The counts README and docs/results.md give (N of the grid's 52 run; the last 52 - N open) are the
+    report's: a new configuration's row cannot land without its count being updated."""
+    from experiments import paper_offline
+
+    total = sum(1 for _ in paper_offline.configurations(paper_offline.METHODS, paper_offline.ENVS,
+                                                        paper_offline.DEMOS, [max(paper_offline.DEMOS)]))
+    run = len(_rows())
+    readme = (ROOT / "README.md").read_text()
+    page = (ROOT / "docs" / "results.md").read_text()
+    assert total == 52
+    assert f"**Results so far: {run} of {total} configurations**" in readme
+    assert f"{run} of {total} configurations run" in readme  # the Status table
+    assert re.search(rf"the last {total - run} of\s+the paper\s+reproduction's {total} configurations", readme)
+    assert f"**{run} have been run**" in page
