@@ -233,6 +233,19 @@ def test_online_benchmark_tiny_mode_writes_its_table(tmp_path, capsys):
     assert "env steps/s" in capsys.readouterr().out
 
 
+def test_cpu_cholesky_benchmark_tiny_mode_times_both_lowerings(tmp_path, capsys):
+    from benchmarks.cpu_cholesky import main
+
+    out = tmp_path / "cholesky.json"
+    main(["--tiny", "--out", str(out)])
+    result = json.loads(out.read_text())
+    assert result["status"] == {"lapack": "ok", "nail_jax": "ok"}
+    assert {(r["lowering"], r["kind"], r["n"], r["batch"]) for r in result["rows"]} == {
+        ("lapack", "op", 3, 4), ("nail_jax", "op", 3, 4)}
+    assert all(r["matrices_per_s"] > 0 and r["compile_s"] > 0 for r in result["rows"])
+    assert "op n=3 batch=4" in capsys.readouterr().out
+
+
 def test_benchmark_timer_threads_the_state_and_refuses_no_repeats():
     from benchmarks.timing import median_seconds
 

@@ -76,7 +76,8 @@ def default_episode_length(name: str) -> int:
 
 def make_env(name: str, backend: str = "mjx"):
     """The environment `name` (one of ENV_NAMES); Brax ones on `backend` (MJX by default; "mujoco" is the
-    same task with its physics on MuJoCo's C engine on the host, many times faster on a CPU)."""
+    same task with its physics on MuJoCo's C engine on the host, many times faster on a CPU). A Brax task
+    installs `cpu_cholesky`'s CPU lowering of the Cholesky factorisation, which MJX runs every step."""
     if name == "pointmass":
         return PointMass()
     if name not in BRAX_ENVS:
@@ -86,6 +87,9 @@ def make_env(name: str, backend: str = "mjx"):
         raise ConfigError(describe("backend", f"one of {list(BRAX_BACKENDS)}", repr(backend), "use --backend=mjx"))
     from brax import envs as brax_envs  # imported lazily: Brax takes seconds to import
 
+    from nail_jax.envs import cpu_cholesky
+
+    cpu_cholesky.install()  # MJX's batched Cholesky can deadlock jaxlib 0.10's CPU thread pool
     if backend == "mujoco":
         from nail_jax.envs.host_physics import host_physics
 
