@@ -47,25 +47,21 @@ def op_rows(sizes, batches, repeats):
 
 
 def rollout_rows(env_names, num_envs, steps, repeats):
-    """Rows timing `steps` MJX steps of each env at each number of vmapped environments, random actions."""
-    from nail_jax.envs import make_env
+    """Rows timing `steps` MJX steps of each env at each number of vmapped environments, random actions, in the
+    CLIs' evaluation rollout (`nail_jax.envs.rollout_returns`)."""
+    from nail_jax.envs import make_env, rollout_returns
 
     rows = []
     for name in env_names:
         env = make_env(name)
+
+        def act(obs, key, size=env.action_size):
+            return jax.random.uniform(key, (size,), minval=-1.0, maxval=1.0)
+
         for n in num_envs:
-            def rollout(key, env=env, n=n):
-                state = jax.vmap(env.reset)(jax.random.split(key, n))
-
-                def step(state, k):
-                    action = jax.random.uniform(k, (n, env.action_size), minval=-1.0, maxval=1.0)
-                    state = jax.vmap(env.step)(state, action)
-                    return state, state.reward
-
-                return jax.lax.scan(step, state, jax.random.split(key, steps))[1].sum()
-
             key = jax.random.key(0)
-            compiled, compile_s = compile_seconds(jax.jit(rollout), key)
+            rollout = jax.jit(lambda k, env=env, act=act, n=n: rollout_returns(env, act, k, n, steps))
+            compiled, compile_s = compile_seconds(rollout, key)
             sec = median_seconds(lambda _: compiled(key), None, repeats)[1]
             rows.append(dict(kind="rollout", env=name, num_envs=n, seconds=sec, env_steps_per_s=n * steps / sec,
                              compile_s=compile_s))

@@ -22,6 +22,9 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.extend.mlir import ir
+from jax.extend.mlir.dialects import stablehlo
+from jax.interpreters import mlir
 
 # Above this size the unrolled program's length (n steps, n² elements each) stops paying for itself.
 UNROLL_MAX_N = 32
@@ -51,10 +54,6 @@ def cholesky_batch_minor(a: jax.Array) -> jax.Array:
 
 
 def _lowering(ctx, operand):
-    from jax.extend.mlir import ir
-    from jax.extend.mlir.dialects import stablehlo
-    from jax.interpreters import mlir
-
     aval, = ctx.avals_in
     if aval.shape[-1] <= UNROLL_MAX_N and np.issubdtype(aval.dtype, np.floating):
         return mlir.lower_fun(cholesky_batch_minor, multiple_results=False)(ctx, operand)
@@ -69,8 +68,6 @@ def install() -> bool:
     if os.environ.get(ENV_VAR, "").lower() == "lapack":
         return _installed
     if not _installed:
-        from jax.interpreters import mlir
-
         mlir.register_lowering(jax.lax.linalg.cholesky_p, _lowering, platform="cpu")
         _installed = True
     return _installed
