@@ -91,11 +91,12 @@ def test_report_regenerates_from_the_records(tmp_path):
 
 
 def test_results_page_table_quotes_the_report():
-    """Every row of docs/results.md's main table carries its configuration's score and return as results.json
-    has them, rounded as printed; and every configuration of results.json has a row."""
-    by_key = {(r["env"], r["num_demos"], METHOD_NAMES[r["algorithm"]]): r for r in _rows().values()
-              if r.get("variant", "paper") == "paper"}
-    pattern = re.compile(r"^\| (\w+) \| (\d+) \| ([\w-]+) \| (\d+) \| "
+    """Every row of docs/results.md's tables (the main one and the ablation's, whose few-updates arm is
+    "O-NAIL 1/5") carries its configuration's score and return as results.json has them, rounded as printed;
+    and every configuration of results.json has a row."""
+    by_key = {(r["env"], r["num_demos"], METHOD_NAMES[r["algorithm"]]
+               + (" 1/5" if r.get("variant", "paper") == "few-updates" else "")): r for r in _rows().values()}
+    pattern = re.compile(r"^\| (\w+) \| (\d+) \| (BC|ValueDice|O-NAIL|O-NAIL 1/5) \| (\d+) \| "
                          r"([−\d.]+) ± ([\d.]+) \| ([−\d.,]+) ± ([\d.,]+) \|")
     seen = set()
     for line in (ROOT / "docs" / "results.md").read_text().splitlines():
