@@ -115,19 +115,25 @@ def test_results_page_table_quotes_the_report():
 
 
 def test_readme_table_quotes_the_report():
-    """README's per-environment rows (O-NAIL's and BC's scores at 1 / 4 / 16 / 50 demos) match results.json."""
+    """README's per-environment rows (O-NAIL's, BC's and ValueDice's scores at 1 / 4 / 16 / 50 demos, and the
+    1 / 5 ablation's at 50) match results.json; a "–" stands exactly where results.json has no row."""
     rows = _rows()
     text = (ROOT / "README.md").read_text()
     checked = 0
     for env in ("halfcheetah", "hopper", "walker2d", "ant"):
-        m = re.search(rf"^\| {env} \| ([−\d. /]+) \| ([−\d. /]+) \|", text, re.M)
+        m = re.search(rf"^\| {env} \| ([−\d. /]+) \| ([−\d. /]+) \| ([−–\d. /]+) \| ([−–\d.]+) \|", text, re.M)
         assert m, f"README has no results row for {env}"
-        for method, cell in (("onail", m.group(1)), ("bc", m.group(2))):
-            for demos, quoted in zip((1, 4, 16, 50), cell.split(" / ")):
-                row = rows[f"{method}-{env}-{demos}demos"]
-                assert _number(quoted) == pytest.approx(row["normalized_score"], abs=5e-4 + 1e-9), (env, method, demos)
-                checked += 1
-    assert checked == 32
+        cells = [(f"{method}-{env}-{demos}demos", quoted)
+                 for method, cell in (("onail", m.group(1)), ("bc", m.group(2)), ("valuedice", m.group(3)))
+                 for demos, quoted in zip((1, 4, 16, 50), cell.split(" / "), strict=True)]
+        cells.append((f"onail-{env}-50demos-few-updates", m.group(4)))
+        for name, quoted in cells:
+            if quoted.strip() == "–":
+                assert name not in rows, f"README says {name} has not run, but results.json has it"
+            else:
+                assert _number(quoted) == pytest.approx(rows[name]["normalized_score"], abs=5e-4 + 1e-9), name
+            checked += 1
+    assert checked == 52
 
 
 def test_counts_of_configurations_run_match_the_report():
