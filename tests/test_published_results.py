@@ -151,3 +151,25 @@ def test_counts_of_configurations_run_match_the_report():
     assert f"{run} of {total} configurations run" in readme  # the Status table
     assert re.search(rf"the last {total - run} of\s+the paper\s+reproduction's {total} configurations", readme)
     assert f"**{run} have been run**" in page
+
+
+def test_results_page_summary_counts_the_verdicts():
+    """docs/results.md's "In short" paragraph counts O-NAIL's wins, ties and losses against BC and ValueDice as
+    `paper_offline.verdict` calls them from results.json."""
+    from experiments.paper_offline import verdict
+
+    score = {(r["env"], r["num_demos"], r["algorithm"]): (r["normalized_score"], r["normalized_score_ci95"])
+             for r in _rows().values() if r.get("variant", "paper") == "paper"}
+    counts = {}
+    for (env, k, method), s in score.items():
+        if method == "onail":
+            for other in ("bc", "valuedice"):
+                if (env, k, other) in score:
+                    tally = counts.setdefault(other, {"wins": 0, "ties": 0, "loses": 0})
+                    tally[verdict(s, score[(env, k, other)])] += 1
+    page = " ".join((ROOT / "docs" / "results.md").read_text().split())
+    bc, vd = counts["bc"], counts["valuedice"]
+    assert (f"against BC, O-NAIL wins {bc['wins']} of the {sum(bc.values())} comparisons" in page
+            and f"ties {bc['ties']} and loses {bc['loses']}" in page), bc
+    assert (f"against ValueDice it ties {vd['ties']} of the {sum(vd.values())} run so far and loses {vd['loses']}"
+            in page and vd["wins"] == 0), vd
