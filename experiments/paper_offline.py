@@ -239,11 +239,17 @@ def verdict(a: tuple[float, float], b: tuple[float, float]) -> str:
     return "ties"
 
 
+def final_scores(rows) -> dict[tuple[str, int, str], tuple[float, float]]:
+    """(env, demos, arm) -> (mean, 95% half-width) of the final normalised score, for report rows; the arm is
+    the algorithm, or "onail-few" for the N_pi / N_Q = 1 / 5 ablation."""
+    return {(r["env"], r["num_demos"], r["algorithm"] + ("-few" if r["variant"] == "few-updates" else "")):
+            (r["normalized_score"], r["normalized_score_ci95"]) for r in rows}
+
+
 def comparison_table(rows: list[dict]) -> list[str]:
     """Markdown rows: per env and number of demos, O-NAIL's final normalised score against BC, ValueDice
     and O-NAIL with few updates (N_pi / N_Q = 1 / 5), judged by non-overlapping 95% intervals."""
-    score = {(r["env"], r["num_demos"], r["algorithm"] + ("-few" if r["variant"] == "few-updates" else "")):
-             (r["normalized_score"], r["normalized_score_ci95"]) for r in rows}
+    score = final_scores(rows)
     others = (("bc", "BC"), ("valuedice", "ValueDice"), ("onail-few", "O-NAIL 1/5 updates"))
     lines = ["| env | demos | O-NAIL vs " + " | O-NAIL vs ".join(n for _, n in others) + " |",
              "|---|---|" + "---|" * len(others)]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import json
+from collections import Counter
 import math
 import pathlib
 import re
@@ -156,17 +157,12 @@ def test_counts_of_configurations_run_match_the_report():
 def test_results_page_summary_counts_the_verdicts():
     """docs/results.md's "In short" paragraph counts O-NAIL's wins, ties and losses against BC and ValueDice as
     `paper_offline.verdict` calls them from results.json."""
-    from experiments.paper_offline import verdict
+    from experiments.paper_offline import final_scores, verdict
 
-    score = {(r["env"], r["num_demos"], r["algorithm"]): (r["normalized_score"], r["normalized_score_ci95"])
-             for r in _rows().values() if r.get("variant", "paper") == "paper"}
-    counts = {}
-    for (env, k, method), s in score.items():
-        if method == "onail":
-            for other in ("bc", "valuedice"):
-                if (env, k, other) in score:
-                    tally = counts.setdefault(other, {"wins": 0, "ties": 0, "loses": 0})
-                    tally[verdict(s, score[(env, k, other)])] += 1
+    score = final_scores(_rows().values())
+    counts = {other: Counter(verdict(s, score[(env, k, other)]) for (env, k, arm), s in score.items()
+                             if arm == "onail" and (env, k, other) in score)
+              for other in ("bc", "valuedice")}
     page = " ".join((ROOT / "docs" / "results.md").read_text().split())
     bc, vd = counts["bc"], counts["valuedice"]
     assert (f"against BC, O-NAIL wins {bc['wins']} of the {sum(bc.values())} comparisons" in page
