@@ -167,5 +167,5 @@ def test_results_page_summary_counts_the_verdicts():
     bc, vd = counts["bc"], counts["valuedice"]
     assert (f"against BC, O-NAIL wins {bc['wins']} of the {sum(bc.values())} comparisons" in page
             and f"ties {bc['ties']} and loses {bc['loses']}" in page), bc
-    assert (f"against ValueDice it ties {vd['ties']} of the {sum(vd.values())} run so far and loses {vd['loses']}"
-            in page and vd["wins"] == 0), vd
+    assert re.search(rf"against ValueDice it wins {vd['wins']} of the {sum(vd.values())} run so far(?: \([^)]*\))?,"
+                     rf" ties {vd['ties']} and loses {vd['loses']}\b", page), vd
