@@ -38,6 +38,7 @@ import os
 import sys
 import time
 
+import numpy as np
 
 import nail_jax as nj
 from experiments.argtypes import nonnegative_int, positive_int
@@ -261,9 +262,43 @@ def comparison_table(rows: list[dict]) -> list[str]:
     return lines
 
 
+# The summary figure's arms: (final_scores arm, label, colour, marker), drawn left to right at each number of demos.
+SUMMARY_ARMS = (("bc", "BC", "C2", "s"), ("valuedice", "ValueDice", "C1", "^"), ("onail", "O-NAIL", "C0", "o"),
+                ("onail-few", "O-NAIL, N_π / N_Q = 1 / 5", "C0", "x"))
+
+
+def summary_figure(rows: list[dict]):
+    """The whole grid at a glance: one panel per environment, the final normalised score (mean and 95%
+    interval over seeds, 0 = random, 1 = expert) of every arm against the number of demos. Unlike the
+    per-environment figures it needs only the report rows, so carried-forward rows are drawn too."""
+    score = final_scores(rows)
+    envs = sorted({e for e, _, _ in score})
+    ks = sorted({k for _, k, _ in score})
+    fig, axes = nj.plotting.pyplot().subplots(1, len(envs), figsize=(4.0 * len(envs), 3.4), dpi=100, squeeze=False,
+                                              sharey=True)
+    width = 0.6 / len(SUMMARY_ARMS)  # the arms sit side by side around each number of demos
+    for ax, env in zip(axes[0], envs):
+        for i, (arm, label, color, marker) in enumerate(SUMMARY_ARMS):
+            pts = [(j, *score[(env, k, arm)]) for j, k in enumerate(ks) if (env, k, arm) in score]
+            if not pts:
+                continue
+            x, m, h = (np.array(v) for v in zip(*pts))
+            ax.errorbar(x + (i - (len(SUMMARY_ARMS) - 1) / 2) * width, m, yerr=h, color=color, marker=marker,
+                        ls="none", capsize=2, ms=5, label=label)
+        ax.axhline(0.0, color="k", ls=":", lw=0.8)  # the random policy
+        ax.axhline(1.0, color="k", ls="--", lw=0.8)  # the expert
+        ax.set_xticks(range(len(ks)), [str(k) for k in ks])
+        ax.set_xlabel("demonstrations")
+        ax.set_title(env)
+    axes[0][0].set_ylabel("final normalised score (95% CI)")
+    axes[0][0].legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    return fig
+
+
 def report(root: str, out: str) -> None:
-    """docs/results-style outputs: one Figure-1-like PNG per environment, results.json / results.csv, and
-    a markdown table of final normalised scores with wall times."""
+    """docs/results-style outputs: one Figure-1-like PNG per environment, summary.png (`summary_figure`),
+    results.json / results.csv, and a markdown table of final normalised scores with wall times."""
     rows = gather_results(root, out)
     if not rows:
         raise SystemExit(f"error: no finished configurations under {root!r} or {out!r}/runs. Fix: run the grid "
@@ -300,6 +335,7 @@ def report(root: str, out: str) -> None:
         fig.tight_layout()
         nio.atomic_write_bytes(os.path.join(out, f"{env}.png"), nj.plotting.figure_png(fig))
     table = [{k: v for k, v in r.items() if k != "path"} for r in rows]
+    nio.atomic_write_bytes(os.path.join(out, "summary.png"), nj.plotting.figure_png(summary_figure(table)))
     nio.atomic_write_json(os.path.join(out, "results.json"), table)
     lines = ["| env | demos | method | seeds | final normalised score (mean ± 95% CI) | wall / compile | device |",
              "|---|---|---|---|---|---|---|"]
@@ -317,7 +353,7 @@ def report(root: str, out: str) -> None:
     w.writerows(table)
     nio.atomic_write_text(os.path.join(out, "results.csv"), buf.getvalue())
     print("\n".join(lines))
-    print(f"wrote {out}/{{{', '.join(e + '.png' for e in envs)}, results.md, results.json, results.csv}}")
+    print(f"wrote {out}/{{{', '.join(e + '.png' for e in envs)}, summary.png, results.md, results.json, results.csv}}")
 
 
 def main(argv=None) -> int:

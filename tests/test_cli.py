@@ -278,6 +278,7 @@ def test_paper_grid_runs_resumes_per_configuration_and_reports(tmp_path, capsys)
     assert (out / "bc-pointmass-4demos" / "summary.json").stat().st_mtime == mtime
     rows = json.loads((rep / "results.json").read_text())
     assert rows[0]["algorithm"] == "bc" and rows[0]["num_demos"] == 4 and (rep / "pointmass.png").exists()
+    assert (rep / "summary.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "| pointmass | 4 | bc | 2 |" in (rep / "results.md").read_text()
 
     # Two pending numbers of demos train in one call (--group-demos, the default): 1 and 2 here, next to 4.

@@ -19,6 +19,7 @@ import shutil
 import numpy as np
 import pytest
 
+from nail_jax.plotting import pyplot
 from nail_jax.stats import mean_ci95, normalized_score
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -89,6 +90,30 @@ def test_report_regenerates_from_the_records(tmp_path):
         row = committed[record.name]
         assert row["normalized_score"] == pytest.approx(summary["normalized_score"], rel=1e-9)
         assert row["final_return_mean"] == pytest.approx(summary["final_return_mean"], rel=1e-9)
+
+
+def test_summary_figure_draws_every_final_score():
+    """summary.png's panels hold, per environment, one point with its 95% interval for every (demos, arm) of
+    results.json, at that number of demos, and nothing else."""
+    from experiments.paper_offline import SUMMARY_ARMS, final_scores, summary_figure
+
+    score = final_scores(_rows().values())
+    arm_of = {label: arm for arm, label, _, _ in SUMMARY_ARMS}
+    fig = summary_figure(list(_rows().values()))
+    drawn = {}
+    for ax in fig.axes:
+        ks = [int(t.get_text()) for t in ax.get_xticklabels()]
+        for bars in ax.containers:  # one errorbar container per arm
+            x, y = bars.lines[0].get_data()
+            (segments,) = bars.lines[2]
+            for xi, yi, seg in zip(x, y, segments.get_segments()):
+                k = ks[int(round(xi))]
+                assert abs(xi - round(xi)) < 0.4, (ax.get_title(), xi)  # next to its own number of demos
+                drawn[(ax.get_title(), k, arm_of[bars.get_label()])] = (yi, (seg[1][1] - seg[0][1]) / 2)
+    pyplot().close(fig)
+    assert sorted(drawn) == sorted(score)
+    for key, (mean, half) in score.items():
+        assert drawn[key] == pytest.approx((mean, half), rel=1e-9, abs=1e-12), key
 
 
 def test_results_page_table_quotes_the_report():
