@@ -183,7 +183,7 @@ def test_cli_help_describes_every_flag():
 
 def test_offline_benchmark_and_roofline_tiny_modes_write_their_tables(tmp_path, capsys):
     from benchmarks.offline_throughput import main
-    from benchmarks.roofline import analytic_flops, main as roofline, xla_flops
+    from benchmarks.roofline import analytic_flops, floor_bytes, main as roofline, xla_flops
 
     out = tmp_path / "bench.json"
     main(["--tiny", "--algorithms", "onail", "--seeds", "1", "2", "--out", str(out)])
@@ -196,6 +196,19 @@ def test_offline_benchmark_and_roofline_tiny_modes_write_their_tables(tmp_path, 
 
     r = roofline(["--tiny", "--throughput", str(out), "--out", str(tmp_path / "roofline.json")])
     assert all(row["tflops"] > 0 for row in r["matmul"]) and r["achieved"]
+    # the memory side: every setting the throughput rows used, XLA's traffic above the no-fusion-can-avoid floor
+    mem = r["memory"]
+    assert mem["bandwidth_bytes_per_s"] > 0 and {(t["compute_dtype"], t["pi_tilde_tables"]) for t in mem["rows"]} \
+        >= {("float32", mem["default_tables"]), ("bfloat16", mem["default_tables"])}
+    assert all(t["bytes_per_update"] > t["floor_bytes_per_update"] > 0 for t in mem["rows"])
+    assert all(a["fraction_of_bandwidth"] > 0 for a in r["achieved"] if a["seeds"] == 2)
+    # hand count at ant's dims: pi 27-256-256-16 and Q 35-256-256-1 with biases; the actor step reads its
+    # gradient and Adam state 8 x 4 B per policy parameter, the frozen critic once, 256 states of 27 floats
+    fb = floor_bytes(27, 8, [256, 256], 256)
+    assert (fb["policy_params"], fb["critic_params"]) == (77_072, 75_265)
+    assert fb["actor_step"] == 32 * 77_072 + 4 * 75_265 + 256 * 4 * 27
+    assert floor_bytes(27, 8, [256, 256], 256, 2, tables=True)["actor_step"] == \
+        32 * 77_072 + 2 * 75_265 + 256 * 4 * (27 + 16)
     # At the paper's sizes the layer-size FLOPs agree with XLA's own count of the compiled steps (the model
     # ignores elementwise work, a few percent there; it dominates only in tiny networks).
     f, fx = analytic_flops(27, 8, [256, 256], 256), xla_flops(27, 8, [256, 256], 256)
