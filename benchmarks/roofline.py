@@ -40,6 +40,19 @@ from nail_jax.precision import with_matmul_precision
 
 
 
+def network_sizes(obs_dim: int, act_dim: int, hidden) -> tuple[list[int], list[int]]:
+    """Layer widths of O-NAIL's policy (obs -> hidden -> tanh-Gaussian mean and log std) and critic
+    ((obs, act) -> hidden -> Q)."""
+    h = list(hidden)
+    return [obs_dim] + h + [2 * act_dim], [obs_dim + act_dim] + h + [1]
+
+
+def compiled_cost(fn, *args) -> dict:
+    """XLA's cost analysis of jitted `fn` compiled for `args` ({} where the backend gives none)."""
+    cost = fn.lower(*args).compile().cost_analysis()
+    return (cost[0] if isinstance(cost, (list, tuple)) else cost) or {}
+
+
 def dense_flops(sizes) -> int:
     """Forward FLOPs per sample of an MLP with layer widths `sizes` = [in, h1, ..., out]."""
     return sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
@@ -55,9 +68,8 @@ def analytic_flops(obs_dim: int, act_dim: int, hidden, batch: int, table_rows_pe
     With pi~ tables (`table_rows_per_step` = table rows per iteration / steps per iteration) no step runs
     pi~; each pays instead its share of the once-per-iteration table forward.
     """
-    h = list(hidden)
-    f_pi = dense_flops([obs_dim] + h + [2 * act_dim])
-    f_q = dense_flops([obs_dim + act_dim] + h + [1])
+    pi_sizes, q_sizes = network_sizes(obs_dim, act_dim, hidden)
+    f_pi, f_q = dense_flops(pi_sizes), dense_flops(q_sizes)
     tabulated = table_rows_per_step is not None
     f_pi_tilde = 0 if tabulated else f_pi  # pi~'s forward per batch row, inside the step
     table = table_rows_per_step * f_pi if tabulated else 0
@@ -79,9 +91,8 @@ def xla_flops(obs_dim: int, act_dim: int, hidden, batch: int) -> dict:
     out = {}
     for phase in alg.phases:
         step = lambda s, k, phase=phase: phase.step(s, sample_batch(d, k, batch), k)
-        cost = jax.jit(step).lower(state, jax.random.key(1)).compile().cost_analysis()
-        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-        out[f"{phase.name}_step"] = float(cost.get("flops", float("nan"))) if cost else float("nan")
+        cost = compiled_cost(jax.jit(step), state, jax.random.key(1))
+        out[f"{phase.name}_step"] = float(cost.get("flops", float("nan")))
     return out
 
 
@@ -105,8 +116,7 @@ def floor_bytes(obs_dim: int, act_dim: int, hidden, batch: int, compute_itemsize
     critic step: Q updated; pi read (a' at s', a0 at s0); rows s, a, s', s0 (and pi~ at s', s0).
     actor step:  pi updated; Q read (frozen); rows s (and pi~ at s).
     Activations are left out: a step whose layers all fused could keep them on chip."""
-    h = list(hidden)
-    n_pi, n_q = mlp_params([obs_dim] + h + [2 * act_dim]), mlp_params([obs_dim + act_dim] + h + [1])
+    n_pi, n_q = (mlp_params(sizes) for sizes in network_sizes(obs_dim, act_dim, hidden))
     table_row = 4 * 2 * act_dim if tables else 0
     critic = 4 * OPTIMIZER_ACCESSES * n_q + compute_itemsize * n_pi + batch * (4 * (3 * obs_dim + act_dim)
                                                                               + 2 * table_row)
@@ -133,9 +143,7 @@ def xla_step_costs(alg, d, seeds: int, batch: int, tables: bool) -> dict:
             k_b, k_s = jax.random.split(k)
             return phase.step(s, sample_batch(d, k_b, batch, t), k_s)[0]
 
-        fn = jax.jit(jax.vmap(step, in_axes=(0, 0 if tables else None, 0)))
-        cost = fn.lower(cast, tab, keys).compile().cost_analysis()
-        cost = (cost[0] if isinstance(cost, (list, tuple)) else cost) or {}
+        cost = compiled_cost(jax.jit(jax.vmap(step, in_axes=(0, 0 if tables else None, 0))), cast, tab, keys)
         out[f"{phase.name}_step"] = {"flops": float(cost.get("flops", float("nan"))),
                                      "bytes": float(cost.get("bytes accessed", float("nan")))}
     return out

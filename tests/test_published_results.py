@@ -97,9 +97,10 @@ def test_summary_figure_draws_every_final_score():
     results.json, at that number of demos, and nothing else."""
     from experiments.paper_offline import SUMMARY_ARMS, final_scores, summary_figure
 
-    score = final_scores(_rows().values())
+    rows = list(_rows().values())
+    score = final_scores(rows)
     arm_of = {label: arm for arm, label, _, _ in SUMMARY_ARMS}
-    fig = summary_figure(list(_rows().values()))
+    fig = summary_figure(rows)
     drawn = {}
     for ax in fig.axes:
         ks = [int(t.get_text()) for t in ax.get_xticklabels()]
