@@ -81,13 +81,11 @@ def analytic_flops(obs_dim: int, act_dim: int, hidden, batch: int, table_rows_pe
 
 def xla_flops(obs_dim: int, act_dim: int, hidden, batch: int) -> dict:
     """XLA's cost-analysis FLOPs of the compiled single-seed critic and actor steps."""
+    from benchmarks.offline_throughput import synthetic_data
+
     alg = nj.make_algorithm("onail", obs_dim, act_dim, hidden=tuple(hidden), batch_size=batch)
     state = alg.init(jax.random.key(0))
-    rng = np.random.default_rng(0)
-    f = lambda *s: jnp.asarray(rng.normal(size=s).astype(np.float32))
-    from nail_jax.offline.train import DeviceData
-    d = DeviceData(f(4096, obs_dim), jnp.tanh(f(4096, act_dim)), f(4096, obs_dim), jnp.zeros(4096, bool),
-                   f(4096, obs_dim), f(8, obs_dim), f(8, act_dim))
+    d = synthetic_data(4096, obs_dim, act_dim)
     out = {}
     for phase in alg.phases:
         step = lambda s, k, phase=phase: phase.step(s, sample_batch(d, k, batch), k)
