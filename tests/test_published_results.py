@@ -164,8 +164,8 @@ def test_readme_table_quotes_the_report():
 
 
 def test_counts_of_configurations_run_match_the_report():
-    """The counts README and docs/results.md give (N of the grid's 52 run; the last 52 - N open) are the
-    report's: a new configuration's row cannot land without its count being updated."""
+    """The counts README and docs/results.md give (N of the grid's 52 run; the last 52 - N open, or all 52
+    run once N = 52) are the report's: a new configuration's row cannot land without its count being updated."""
     from experiments import paper_offline
 
     total = sum(1 for _ in paper_offline.configurations(paper_offline.METHODS, paper_offline.ENVS,
@@ -174,9 +174,14 @@ def test_counts_of_configurations_run_match_the_report():
     readme = (ROOT / "README.md").read_text()
     page = (ROOT / "docs" / "results.md").read_text()
     assert total == 52
-    assert f"**Results so far: {run} of {total} configurations**" in readme
+    assert f"**Results{' so far' if run < total else ''}: {run} of {total} configurations**" in readme
     assert f"{run} of {total} configurations run" in readme  # the Status table
-    assert re.search(rf"the last {total - run} of\s+the paper\s+reproduction's {total} configurations", readme)
+    still_open = re.findall(r"the last (\d+) of\s+the paper\s+reproduction's (\d+) configurations", readme)
+    if run < total:
+        assert (str(total - run), str(total)) in still_open, still_open
+    else:  # complete: the introduction says so, and no sentence still counts configurations as open
+        assert re.search(rf"All {total} of\s+the paper\s+reproduction's configurations have run", readme)
+        assert not still_open, still_open
     assert f"**{run} have been run**" in page
 
 
@@ -193,5 +198,6 @@ def test_results_page_summary_counts_the_verdicts():
     bc, vd = counts["bc"], counts["valuedice"]
     assert (f"against BC, O-NAIL wins {bc['wins']} of the {sum(bc.values())} comparisons" in page
             and f"ties {bc['ties']} and loses {bc['loses']}" in page), bc
-    assert re.search(rf"against ValueDice it wins {vd['wins']} of the {sum(vd.values())} run so far(?: \([^)]*\))?,"
+    so_far = " run so far" if len(_rows()) < 52 else ""  # the grid's 52 configurations: none left once all ran
+    assert re.search(rf"against ValueDice it wins {vd['wins']} of the {sum(vd.values())}{so_far}(?: \([^)]*\))?,"
                      rf" ties {vd['ties']} and loses {vd['loses']}\b", page), vd
