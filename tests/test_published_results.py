@@ -32,6 +32,14 @@ def _rows() -> dict[str, dict]:
     return {r["name"]: r for r in json.loads((REPORT / "results.json").read_text())}
 
 
+def _grid_size() -> int:
+    """The number of configurations in the paper's grid (methods x envs x demos, plus the ablation at 50)."""
+    from experiments import paper_offline
+
+    return sum(1 for _ in paper_offline.configurations(paper_offline.METHODS, paper_offline.ENVS,
+                                                        paper_offline.DEMOS, [max(paper_offline.DEMOS)]))
+
+
 def _number(text: str) -> float:
     return float(text.replace("−", "-").replace(",", ""))
 
@@ -166,10 +174,7 @@ def test_readme_table_quotes_the_report():
 def test_counts_of_configurations_run_match_the_report():
     """The counts README and docs/results.md give (N of the grid's 52 run; the last 52 - N open, or all 52
     run once N = 52) are the report's: a new configuration's row cannot land without its count being updated."""
-    from experiments import paper_offline
-
-    total = sum(1 for _ in paper_offline.configurations(paper_offline.METHODS, paper_offline.ENVS,
-                                                        paper_offline.DEMOS, [max(paper_offline.DEMOS)]))
+    total = _grid_size()
     run = len(_rows())
     readme = (ROOT / "README.md").read_text()
     page = (ROOT / "docs" / "results.md").read_text()
@@ -190,7 +195,8 @@ def test_results_page_summary_counts_the_verdicts():
     `paper_offline.verdict` calls them from results.json."""
     from experiments.paper_offline import final_scores, verdict
 
-    score = final_scores(_rows().values())
+    rows = _rows()
+    score = final_scores(rows.values())
     counts = {other: Counter(verdict(s, score[(env, k, other)]) for (env, k, arm), s in score.items()
                              if arm == "onail" and (env, k, other) in score)
               for other in ("bc", "valuedice")}
@@ -198,6 +204,6 @@ def test_results_page_summary_counts_the_verdicts():
     bc, vd = counts["bc"], counts["valuedice"]
     assert (f"against BC, O-NAIL wins {bc['wins']} of the {sum(bc.values())} comparisons" in page
             and f"ties {bc['ties']} and loses {bc['loses']}" in page), bc
-    so_far = " run so far" if len(_rows()) < 52 else ""  # the grid's 52 configurations: none left once all ran
+    so_far = " run so far" if len(rows) < _grid_size() else ""  # none left once the whole grid has run
     assert re.search(rf"against ValueDice it wins {vd['wins']} of the {sum(vd.values())}{so_far}(?: \([^)]*\))?,"
                      rf" ties {vd['ties']} and loses {vd['loses']}\b", page), vd
