@@ -46,6 +46,8 @@ def main(argv=None) -> int:
     p.add_argument("--env-steps", type=positive_int, default=1_000_000, help="training environment steps")
     p.add_argument("--num-envs", type=positive_int, default=None,
                    help="parallel environments (default: sac 4, ppo 2048)")
+    p.add_argument("--updates-per-iteration", type=positive_int, default=None,
+                   help="SAC: gradient steps per iteration of --num-envs env steps (default --num-envs: one each)")
     p.add_argument("--eval-every", type=positive_int, default=50_000,
                    help="env steps per logged, checkpointed chunk (SAC also evaluates there)")
     p.add_argument("--unroll-length", type=positive_int, default=20, help="PPO: steps per environment per iteration")
@@ -160,17 +162,20 @@ class Trainer(NamedTuple):
 
 
 def _sac_trainer(args, env, episode_length) -> Trainer:
+    import optax
+
     from nail_jax.experts_sac import make_expert_program
     from nail_jax.rl.sac import SACConfig
 
     n = args.num_envs or 4
-    cfg = SACConfig(num_envs=n, episode_length=episode_length, updates_per_iteration=n)
+    cfg = SACConfig(num_envs=n, episode_length=episode_length, updates_per_iteration=args.updates_per_iteration or n)
     prog = make_expert_program(env, cfg, args.env_steps, eval_every_env_steps=args.eval_every)
     identity = data.Normalizer.identity(env.observation_size)
 
     def chunk(state):
         state, (r_s, r_d, m) = prog.chunk(state)
-        return state, {"env_steps": state.env_steps, "return_stochastic": r_s, "return_deterministic": r_d, **m}
+        return state, {"env_steps": state.env_steps, "gradient_steps": optax.tree_utils.tree_get(state.q_opt, "count"),
+                       "return_stochastic": r_s, "return_deterministic": r_d, **m}
 
     return Trainer("sac", cfg.hidden, cfg.log_std_max, prog.num_chunks, jax.jit(prog.init),
                    jax.jit(chunk, donate_argnums=0), lambda s: s, lambda tree, key: tree,
@@ -236,9 +241,10 @@ def train_expert(args, env, episode_length) -> str:
         state = tr.init(key)
     device = device_kind()
     print(f"{tr.name.upper()} expert on {args.env} ({device}): {tr.num_chunks} chunks", flush=True)
+    counts = ("env_steps", "gradient_steps")  # logged as ints, the rest as floats
     for i in range(done, tr.num_chunks):
         state, m = tr.chunk(state)
-        rec = {"chunk": i + 1, **{k: (int(v) if k == "env_steps" else float(v)) for k, v in m.items()},
+        rec = {"chunk": i + 1, **{k: (int(v) if k in counts else float(v)) for k, v in m.items()},
                "wall_s": time.perf_counter() - t0, "device": device}
         with open(log_path, "a") as f:
             f.write(json.dumps(rec) + "\n")

@@ -11,9 +11,11 @@ from nail_jax import data
 def test_sac_expert_pipeline_and_regeneration(tmp_path):
     out = tmp_path / "experts"
     common = ["--env=pointmass", "--num-trajectories=3", "--episode-length=50", f"--output-dir={out}"]
-    assert main(common + ["--trainer=sac", "--env-steps=10200", "--num-envs=2", "--eval-every=100"]) == 0
+    assert main(common + ["--trainer=sac", "--env-steps=10200", "--num-envs=2", "--eval-every=100",
+                          "--updates-per-iteration=3"]) == 0
     log = [json.loads(line) for line in (out / "pointmass_sac_log.jsonl").read_text().splitlines()]
-    assert len(log) == 2 and log[-1]["env_steps"] == 10200
+    # 100 iterations of 2 env steps after the 10,000-step warm-up, 3 gradient steps each
+    assert len(log) == 2 and log[-1]["env_steps"] == 10200 and log[-1]["gradient_steps"] == 300
     ds = data.load(str(out / "pointmass.npz"))
     m = ds.metadata
     assert m["expert_training"]["trainer"] == "sac" and m["expert_training"]["train_env_steps"] == 10200
