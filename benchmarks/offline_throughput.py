@@ -153,6 +153,8 @@ def main(argv=None):
     p.add_argument("--repeats", type=positive_int, default=3)
     p.add_argument("--precision", default="float32", choices=MATMUL_PRECISIONS,
                    help="matmul precision of the sweep (the library's default: float32)")
+    p.add_argument("--compute-dtype", default="float32", choices=COMPUTE_DTYPES,
+                   help="network compute dtype of the sweep's ONAIL and ValueDice (the library's default: float32)")
     p.add_argument("--variant-precisions", nargs="*", default=["tensorfloat32", "bfloat16"], choices=MATMUL_PRECISIONS,
                    help="extra fused ONAIL rows at the largest seed count, one per matmul precision")
     p.add_argument("--variant-dtypes", nargs="*", default=["bfloat16"], choices=COMPUTE_DTYPES,
@@ -197,9 +199,11 @@ def main(argv=None):
 
     for name in args.algorithms:
         alg = algorithm(name, args.obs_dim, args.act_dim, args.hidden, args.batch_size, args.critic_steps,
-                        args.actor_steps)
+                        args.actor_steps, args.compute_dtype)
         iterations = max(1, args.fused_steps // alg.steps_per_iteration)
         alg_kwargs = dict(hidden=tuple(args.hidden), batch_size=args.batch_size)
+        if name != "bc":
+            alg_kwargs.update(compute_dtype=args.compute_dtype)
         if name == "onail":
             alg_kwargs.update(critic_steps=args.critic_steps, actor_steps=args.actor_steps)
         single_run = None
@@ -216,23 +220,26 @@ def main(argv=None):
                 total = sum(single_run() for _ in range(seeds))  # the single-seed program once per seed
                 rows.append(dict(mode="sequential", rate=steps * seeds / total, compile_s=None))
             for r in rows:
-                r.update(algorithm=name, seeds=seeds, peak_bytes=peak_memory_bytes(), precision=args.precision, unroll=1,
+                r.update(algorithm=name, seeds=seeds, peak_bytes=peak_memory_bytes(), precision=args.precision,
+                         unroll=1, compute_dtype=args.compute_dtype if name != "bc" else "float32",
                          pi_tilde_tables=uses_pi_tilde_tables(alg, d, args.batch_size))
                 report(r)
         if name != "onail":
             continue
         # The "make it fast" knobs, each measured alone against the default row above.
         seeds = max(args.seeds)
-        variants = ([Variant(f"fused precision={p_}", p_) for p_ in args.variant_precisions]
+        base = args.compute_dtype
+        variants = ([Variant(f"fused precision={p_}", p_, dtype=base) for p_ in args.variant_precisions]
                     + [Variant(f"fused dtype={t}", "default", dtype=t) for t in args.variant_dtypes]
-                    + [Variant(f"fused unroll={u}", args.precision, unroll=u) for u in args.variant_unrolls])
+                    + [Variant(f"fused unroll={u}", args.precision, unroll=u, dtype=base)
+                       for u in args.variant_unrolls])
         if args.variant_no_tables:
-            variants.append(Variant("fused pi~ tables off", args.precision, tables=False))
+            variants.append(Variant("fused pi~ tables off", args.precision, dtype=base, tables=False))
         if args.variant_cast_per_step:
             variants += [Variant(f"fused dtype={t} cast/step", "default", dtype=t, cast_frozen=False)
                          for t in args.variant_dtypes]
         for v in variants:
-            v_alg = alg if v.dtype == "float32" else algorithm(
+            v_alg = alg if v.dtype == base else algorithm(
                 name, args.obs_dim, args.act_dim, args.hidden, args.batch_size, args.critic_steps, args.actor_steps,
                 v.dtype)
             compile_s, run, mem = make_fused(v_alg, d, seeds, iterations, v.precision, v.unroll, v.tables,

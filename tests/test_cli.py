@@ -193,6 +193,11 @@ def test_offline_benchmark_and_roofline_tiny_modes_write_their_tables(tmp_path, 
     assert ("onail", 2, "fused precision=tensorfloat32") in modes and ("onail", 2, "fused unroll=2") in modes
     assert all(r["rate"] > 0 for r in saved["rows"]) and saved["device"] == "CPU" and saved["cpu"].endswith(" cores")
     assert "seed-updates/s" in capsys.readouterr().out
+    # --compute-dtype sets the sweep's dtype, and the variants that name no dtype of their own keep it
+    bf = main(["--tiny", "--algorithms", "onail", "--seeds", "1", "--variant-precisions", "--variant-dtypes",
+               "--compute-dtype", "bfloat16", "--out", str(tmp_path / "bf16.json")])
+    assert {(r["mode"], r["compute_dtype"]) for r in bf["rows"]} == {
+        (m, "bfloat16") for m in ("fused", "loop", "sequential", "fused unroll=2")}
 
     r = roofline(["--tiny", "--throughput", str(out), "--out", str(tmp_path / "roofline.json")])
     assert all(row["tflops"] > 0 for row in r["matmul"]) and r["achieved"]
