@@ -60,7 +60,8 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     choices = online.reward_models.ESTIMATORS[algorithm]
     if len(choices) > 1:
         p.add_argument("--estimator", choices=list(choices), default=choices[0],
-                       help="density-ratio estimator: BCE logits or KLIEP" if algorithm == "nail"
+                       help="density-ratio estimator: BCE logits, KLIEP, or BCE logits nu(o) - w log pi~(a|s) "
+                            "with w learned from 0 (bce-prior; w = 1 is AIRL's discriminator)" if algorithm == "nail"
                        else "bce: GAIL's JS discriminator; kliep: the f-GAN reverse-KL discriminator")
     if algorithm == "airl":
         p.add_argument("--disentangled", action="store_true", help="nu_bar = f(s) + gamma h(s') - h(s)")

@@ -180,6 +180,42 @@ def test_kl_weight_weighs_nails_prior_term_and_transfer_keeps_the_frozen_rewards
             online.make_train(tiny_config(algorithm, kl_weight=2.0), env, demos)
 
 
+def test_bce_prior_estimator_is_plain_nail_at_w_0_and_airl_at_w_1(pointmass):
+    """NAIL's bce-prior logits nu(o) - w log pi~(a|s): at w = 0 its loss and policy step are plain NAIL's with
+    the BCE estimator D = nu, at w = 1 AIRL's (Corollary AIRLisNAIL: the prior's (1 - w) log pi~ vanishes);
+    trained, w moves off 0 and is logged, NaN for the other estimators."""
+    env, demos = pointmass
+    kw = dict(iterations=2, eval_every=2, policy_steps=3, disc_steps=2)
+    prior = online.make_program(tiny_config("nail", estimator="bce-prior", **kw), env, demos)
+    key = jax.random.key(0)
+    t = demos.transitions
+    e = Samples(t.obs[:64], t.action[:64], t.next_obs[:64], jnp.asarray(t.terminated[:64]))
+    a = e._replace(action=jnp.clip(e.action[::-1] + 0.3, -1.0, 1.0))
+    for w, other in ((0.0, "nail"), (1.0, "airl")):
+        ref = online.make_program(tiny_config(other, **kw), env, demos)
+        carry, _ = ref.init(key, ref.data)
+        nu, pi_tilde = carry.disc_params, carry.pi_tilde_params
+        params = {"nu": nu, "w": jnp.asarray(w)}
+        np.testing.assert_allclose(prior.reward_model.loss(params, e, a, pi_tilde, key)[0],
+                                   ref.reward_model.loss(nu, e, a, pi_tilde, key)[0], rtol=1e-6)
+        np.testing.assert_allclose(prior.reward_model.reward(params, a, pi_tilde),
+                                   ref.reward_model.reward(nu, a, pi_tilde))
+        s_ref = jax.jit(ref.algorithm.update)(carry.sac, (nu, pi_tilde))[0]
+        s_prior = jax.jit(prior.algorithm.update)(carry.sac, (params, pi_tilde))[0]
+        flat = lambda s: jax.flatten_util.ravel_pytree((s.policy_params, s.q_params))[0]
+        np.testing.assert_allclose(flat(s_prior), flat(s_ref), rtol=1e-5, atol=1e-6)
+    r_lb = prior.reward_model.lower_bound_reward({"nu": nu, "w": jnp.asarray(0.25)}, a, pi_tilde)
+    log_pi_tilde = prior.reward_model.log_prior(pi_tilde, a.obs, a.action)
+    np.testing.assert_allclose(r_lb, ref.reward_model.reward(nu, a, pi_tilde) + 0.75 * log_pi_tilde, rtol=1e-5)
+
+    carry, m = jax.jit(online.make_train(prior.config, env, demos))(key)
+    _assert_finite(carry, m)
+    w = np.asarray(m.prior_weight)
+    assert np.isnan(w[0]) and np.all(w[1:] != 0.0) and float(carry.disc_params["w"]) == w[-1]
+    assert np.all(np.isnan(np.asarray(jax.jit(online.make_train(tiny_config("nail", **kw), env, demos))(key)[1]
+                                      .prior_weight)))
+
+
 def test_entropy_floor_is_refused_for_gail(pointmass):
     env, demos = pointmass
     with pytest.raises(nj.ConfigError, match="entropy_floor.*GAIL"):

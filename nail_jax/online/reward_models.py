@@ -7,6 +7,7 @@ adds -alpha log pi itself (or -alpha (log pi - log pi~) when the model has a pri
 
   nail / bce    D(o) ~ log q/p~ (Eq. dre_classification)        r = D(o), prior pi~          alpha = 1
   nail / kliep  nu(o) ~ log p~/q (Eq. fgan_rkl_objective)       r = -nu(o), prior pi~        alpha = 1
+  nail / bce-prior  D(o) = nu(o) - w log pi~(a|s), w learned   r = nu(o), prior (1-w) pi~   alpha = 1
   airl          logits nu_bar(o) - log pi~(a|s) (Eq. airl_disc)  r = nu_bar(o) (~ r_lb)       alpha = 1
   gail / bce    D(o), JS-GAN (Eq. GAN)                           r = -log(1 - sigmoid D)     alpha tuned
   gail / kliep  nu(o), f-GAN reverse KL                          r = -1 - nu(o)              alpha tuned
@@ -15,7 +16,11 @@ NAIL's objective E_{p^pi}[r_lb - log pi] with r_lb = r_adv + log pi~ (Eq. lb_obj
 E_{p^pi}[r_adv - (log pi - log pi~)]: by Lemma Q_relations the two soft Q-functions differ by exactly
 log pi~(a|s), so the policies and their improvement are identical, but log pi~ is then evaluated only at
 actions of the current policy instead of at old replay actions, where a narrow pi~ gives rewards of -100s.
-`lower_bound_reward` gives r_lb itself for reporting. pi~ is the frozen snapshot of the policy that produced
+`lower_bound_reward` gives r_lb itself for reporting. The bce-prior estimator gives NAIL's classifier log pi~(a|s)
+as a feature with a learned weight w (from 0: plain BCE), since D ~ log q - log rho~ - log pi~ carries that term
+exactly and an MLP of o represents it poorly once pi~ narrows; w = 1 is AIRL's discriminator (Corollary AIRLisNAIL).
+Its w log pi~ part of D moves into the prior by the same lemma: r = D + w log pi~ = nu(o) at replay actions and
+(1 - w) log pi~ at the current policy's. pi~ is the frozen snapshot of the policy that produced
 the agent samples. AIRL's `disentangled` option
 uses nu_bar(s, s') = f(s) + gamma h(s') - h(s), whose f(s) is the reward meant to transfer.
 """
@@ -33,7 +38,7 @@ from nail_jax.rl import absorbing as absorbing_lib
 
 Array = jax.Array
 
-ESTIMATORS = {"nail": ("bce", "kliep"), "airl": ("bce",), "gail": ("bce", "kliep")}
+ESTIMATORS = {"nail": ("bce", "kliep", "bce-prior"), "airl": ("bce",), "gail": ("bce", "kliep")}
 
 
 class Samples(NamedTuple):
@@ -62,6 +67,9 @@ class RewardModel(NamedTuple):
     entropy_alpha: float | None  # SAC's fixed alpha (1: the entropy-regularised objective) or None (tuned)
     log_prior: Callable[[Any, Array, Array], Array] | None  # (pi_tilde_params, obs, action) -> log pi~, or None
     lower_bound_reward: Callable[[Any, Samples, Any], Array]  # r_lb (NAIL, AIRL) or the adversarial reward
+    # params -> the learned weight w on -log pi~ in the logits (NAIL's bce-prior estimator); the policy step's
+    # prior is then (1 - w) log pi~. None: no such weight (the prior, if any, is log pi~ itself).
+    logit_prior_weight: Callable[[Any], Array] | None = None
 
 
 def check(algorithm: str, estimator: str, disentangled: bool) -> None:
@@ -133,6 +141,13 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
 
         state_reward = nu
 
+    prior_feature = estimator == "bce-prior"
+    if prior_feature:  # params {"nu": the classifier's, "w": its weight on -log pi~}, w from 0 (plain BCE)
+        base_init, base_nu, base_nu_single = init, nu, nu_single
+        init = lambda key: {"nu": base_init(key), "w": jnp.zeros(())}
+        nu = lambda params, b: base_nu(params["nu"], b)
+        nu_single = lambda params, x: base_nu_single(params["nu"], x)
+
     def penalty(params, expert: Samples, agent: Samples, key):
         if gradient_penalty_weight <= 0.0:
             return 0.0
@@ -144,9 +159,10 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
 
     def loss(params, expert: Samples, agent: Samples, pi_tilde_params, key):
         le, la = nu(params, expert), nu(params, agent)
-        if airl:  # logits nu_bar - log pi~, Eq. airl_disc
-            le = losses.airl_logits(le, log_pi_tilde(pi_tilde_params, expert))
-            la = losses.airl_logits(la, log_pi_tilde(pi_tilde_params, agent))
+        if airl or prior_feature:  # logits nu_bar - log pi~, Eq. airl_disc (bce-prior: nu - w log pi~)
+            w = params["w"] if prior_feature else 1.0
+            le = losses.airl_logits(le, w * log_pi_tilde(pi_tilde_params, expert))
+            la = losses.airl_logits(la, w * log_pi_tilde(pi_tilde_params, agent))
         if kliep:
             obj = losses.kliep_loss(la, le)
             acc = 0.5 * (jnp.mean(le < 0) + jnp.mean(la > 0))  # nu ~ log p/q: expert below 0, agent above
@@ -156,6 +172,15 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
         total = obj + penalty(params, expert, agent, key)
         return total, {"objective": obj, "accuracy": acc}
 
+    if prior_feature:
+        def reward(params, b: Samples, pi_tilde_params):  # D + w log pi~; the (1 - w) log pi~ enters as the prior
+            return nu(params, b)
+
+        def r_lb(params, b: Samples, pi_tilde_params):  # D + log pi~ = nu + (1 - w) log pi~
+            lp = log_pi_tilde(pi_tilde_params, b)
+            return losses.lower_bound_reward(losses.airl_logits(nu(params, b), params["w"] * lp), lp)
+
+        return RewardModel("nail", init, loss, reward, reward, 1.0, log_prior, r_lb, lambda params: params["w"])
     if algorithm == "nail":
         sign = -1.0 if kliep else 1.0  # KLIEP's nu estimates log p/q: the log-ratio log q/p is -nu
 

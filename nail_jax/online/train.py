@@ -47,7 +47,9 @@ class OnlineConfig:
     environments, buffer, learning rates); `policy_steps` overrides its updates per iteration."""
 
     algorithm: str = "nail"  # "nail" | "airl" | "gail"
-    estimator: str = "bce"  # nail: "bce" | "kliep"; gail: "bce" (JS) | "kliep" (f-GAN reverse KL); airl: "bce"
+    # nail: "bce" | "kliep" | "bce-prior" (BCE with a learned weight on -log pi~); gail: "bce" (JS) | "kliep"
+    # (f-GAN reverse KL); airl: "bce"
+    estimator: str = "bce"
     observation: Any = "state_action"  # "state_action" | "state" | "state_transition" | fn(obs, action, next_obs)
     disentangled: bool = False  # AIRL's nu_bar = f(s) + gamma h(s') - h(s)
     iterations: int = 100
@@ -148,8 +150,8 @@ def _with_learned(c: OnlineCarry, learned) -> OnlineCarry:
 class OnlineMetrics(NamedTuple):
     """Per evaluation point, each [P] (or [seeds, P] under vmap): env and policy-gradient steps, returns,
     the discriminator objective before and after each iteration's steps, its accuracy, the learned
-    reward on expert and agent transitions and its spread, SAC's Q loss, alpha and entropy, and the env
-    step at which the seed diverged and was frozen (-1: healthy).
+    reward on expert and agent transitions and its spread, SAC's Q loss, alpha and entropy, the bce-prior
+    estimator's weight w, and the env step at which the seed diverged and was frozen (-1: healthy).
     """
     env_steps: Array
     gradient_steps: Array  # policy (SAC) gradient steps
@@ -164,6 +166,7 @@ class OnlineMetrics(NamedTuple):
     q_loss: Array
     alpha: Array
     entropy: Array
+    prior_weight: Array  # NAIL's bce-prior estimator: its learned weight w on -log pi~ (NaN for the others)
     diverged_at: Array  # env step at which this seed diverged (and was frozen), -1 if it did not
 
 
@@ -240,8 +243,10 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
     init takes (key, data, frozen) with frozen = (disc_params, pi_tilde_params) of a finished run)."""
     check_config(config)
     obs_model = obs_lib.make_observation(config.observation)
-    # AIRL's logits need log pi~ at the expert's actions; the other methods read them only through o.
-    needs_actions = obs_model.uses_action or config.algorithm == "airl" or (config.bc_steps > 0 and not transfer)
+    # AIRL's logits (and NAIL's bce-prior ones) need log pi~ at the expert's actions; the others read them
+    # only through o.
+    needs_actions = (obs_model.uses_action or config.algorithm == "airl" or config.estimator == "bce-prior"
+                     or (config.bc_steps > 0 and not transfer))
     data_lib.validate(demos, env.observation_size, env.action_size, "demonstrations", require_actions=needs_actions)
     d = expert_data(demos, env.action_size)
     # With absorbing states both the learner and the evaluation see (obs, indicator); the expert's self-loops
@@ -272,7 +277,8 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
         return reward_of(disc_params, _samples(b), pi_tilde)
 
     def log_prior(obs, action, aux):
-        return model.log_prior(aux[1], obs, action)
+        lp = model.log_prior(aux[1], obs, action)
+        return lp if model.logit_prior_weight is None else (1.0 - model.logit_prior_weight(aux[0])) * lp
 
     log_prior_fn = log_prior if model.log_prior is not None else None
 
@@ -345,7 +351,8 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
         k_re, k_ra = jax.random.split(k_r)
         r_e = reward_of(disc_params, _sample(dd, k_re, B), pi_tilde)
         r_a = reward_of(disc_params, _sample(agent, k_ra, B), pi_tilde)
-        stats = (before, after, acc, r_e.mean(), r_a.mean(), r_a.std(), sm["q_loss"], sm["alpha"], sm["entropy"])
+        w = nan if model.logit_prior_weight is None else model.logit_prior_weight(disc_params)
+        stats = (before, after, acc, r_e.mean(), r_a.mean(), r_a.std(), sm["q_loss"], sm["alpha"], sm["entropy"], w)
         new = OnlineCarry(s, disc_params, disc_state, pi_tilde, k_next, carry.diverged_at)
         # A non-finite loss or parameter freezes this seed's learning only; the other seeds go on.
         ok = all_finite(_learned(new)) & jnp.isfinite(sm["q_loss"]) & jnp.isfinite(sm["pi_loss"])
@@ -354,7 +361,7 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
 
     def metrics(carry: OnlineCarry, key, stats=None):
         r_s, r_d = (nan, nan) if config.deferred_eval else evaluate(carry.sac.policy_params, key)
-        stats = (nan,) * 9 if stats is None else stats
+        stats = (nan,) * 10 if stats is None else stats
         iterations_done = (carry.sac.env_steps - config.warmup_steps * sac_cfg.num_envs) // config.env_steps_per_iteration
         return OnlineMetrics(carry.sac.env_steps, iterations_done * config.policy_steps, r_s, r_d, *stats,
                              carry.diverged_at)
