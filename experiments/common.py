@@ -301,6 +301,14 @@ def without_options(argv: list[str], parser: argparse.ArgumentParser, dests: set
     return out
 
 
+def restore_metrics(metrics_cls, saved: dict):
+    """One evaluation point of a checkpoint's metric history as `metrics_cls`; a metric added to the library
+    after the checkpoint was written (say OnlineMetrics.prior_weight) is NaN there, so that the run resumes."""
+    values = {k: np.asarray(v) for k, v in saved.items()}
+    like = next(iter(values.values()))
+    return metrics_cls(**{f: values.get(f, np.full(like.shape, np.nan)) for f in metrics_cls._fields})
+
+
 def load_resume_checkpoint(load, path: str, carry_shape, recorded_versions: dict | None, warn: bool = True):
     """`load(path, carry_shape)` -> (carry, extra) for a resume, told apart by the libraries the run started
     with (config.json's "versions"): where a checkpoint does not fit and a library changed since, the error
@@ -564,7 +572,7 @@ def drive(algorithm: str, args, argv, setup) -> int:
         carry, extra = load_resume_checkpoint(checkpoint.load_orbax if orbax_ckpt else checkpoint.load, ckpt_path,
                                               carry_shape, recorded_versions)
         carry = sh.shard_seeds(carry, mesh)
-        history = [exp.metrics_cls(**{k: np.asarray(v) for k, v in h.items()}) for h in extra["history"]]
+        history = [restore_metrics(exp.metrics_cls, h) for h in extra["history"]]
         done, prior_wall = int(extra["chunks_done"]), float(extra["wall_time_s"])
         snapshots = [checkpoint.load(snap_path(i), snap_template)[0]
                      for i in range(done + 1)] if deferred else []

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from flax import serialization
 
-from experiments.common import load_resume_checkpoint, run
+from experiments.common import load_resume_checkpoint, restore_metrics, run
 from nail_jax import checkpoint
 from nail_jax.errors import NailError
 from nail_jax.versions import library_versions
@@ -218,3 +218,11 @@ def test_interrupted_online_run_resumes_to_the_uninterrupted_result(tmp_path, mo
     assert _chunks_done(out / "checkpoint.msgpack") == 1 and not (out / "summary.json").exists()
     assert main("nail", "", ["--resume", str(out)]) == 0
     _same_results(ref, out)
+
+
+def test_a_checkpoint_written_before_a_metric_was_added_restores_it_as_nan():
+    from nail_jax.online import OnlineMetrics
+    point = {f: np.arange(4.0) for f in OnlineMetrics._fields if f != "prior_weight"}  # a 4-seed point of old
+    m = restore_metrics(OnlineMetrics, point)
+    assert np.all(np.isnan(m.prior_weight)) and m.prior_weight.shape == (4,)
+    np.testing.assert_array_equal(m.entropy, np.arange(4.0))
