@@ -207,6 +207,15 @@ def test_bce_prior_estimator_is_plain_nail_at_w_0_and_airl_at_w_1(pointmass):
     r_lb = prior.reward_model.lower_bound_reward({"nu": nu, "w": jnp.asarray(0.25)}, a, pi_tilde)
     log_pi_tilde = prior.reward_model.log_prior(pi_tilde, a.obs, a.action)
     np.testing.assert_allclose(r_lb, ref.reward_model.reward(nu, a, pi_tilde) + 0.75 * log_pi_tilde, rtol=1e-5)
+    # floored, the feature is max(log pi~, floor) in the logits and in the prior moved to the policy step
+    floored = online.make_program(tiny_config("nail", estimator="bce-prior", prior_feature_floor=-1.0, **kw),
+                                  env, demos).reward_model
+    assert np.any(log_pi_tilde < -1.0) and np.any(log_pi_tilde > -1.0)
+    np.testing.assert_allclose(floored.lower_bound_reward({"nu": nu, "w": jnp.asarray(0.25)}, a, pi_tilde),
+                               ref.reward_model.reward(nu, a, pi_tilde) + log_pi_tilde
+                               - 0.25 * np.maximum(log_pi_tilde, -1.0), rtol=1e-5)
+    with pytest.raises(nj.ConfigError, match="prior_feature_floor.*bce-prior"):
+        online.make_train(tiny_config("nail", prior_feature_floor=-1.0, **kw), env, demos)
 
     carry, m = jax.jit(online.make_train(prior.config, env, demos))(key)
     _assert_finite(carry, m)

@@ -7,7 +7,7 @@ adds -alpha log pi itself (or -alpha (log pi - log pi~) when the model has a pri
 
   nail / bce    D(o) ~ log q/p~ (Eq. dre_classification)        r = D(o), prior pi~          alpha = 1
   nail / kliep  nu(o) ~ log p~/q (Eq. fgan_rkl_objective)       r = -nu(o), prior pi~        alpha = 1
-  nail / bce-prior  D(o) = nu(o) - w log pi~(a|s), w learned   r = nu(o), prior (1-w) pi~   alpha = 1
+  nail / bce-prior  D(o) = nu(o) - w log pi~(a|s), w learned   r = nu(o), prior pi~^(1-w)   alpha = 1
   airl          logits nu_bar(o) - log pi~(a|s) (Eq. airl_disc)  r = nu_bar(o) (~ r_lb)       alpha = 1
   gail / bce    D(o), JS-GAN (Eq. GAN)                           r = -log(1 - sigmoid D)     alpha tuned
   gail / kliep  nu(o), f-GAN reverse KL                          r = -1 - nu(o)              alpha tuned
@@ -67,9 +67,10 @@ class RewardModel(NamedTuple):
     entropy_alpha: float | None  # SAC's fixed alpha (1: the entropy-regularised objective) or None (tuned)
     log_prior: Callable[[Any, Array, Array], Array] | None  # (pi_tilde_params, obs, action) -> log pi~, or None
     lower_bound_reward: Callable[[Any, Samples, Any], Array]  # r_lb (NAIL, AIRL) or the adversarial reward
-    # params -> the learned weight w on -log pi~ in the logits (NAIL's bce-prior estimator); the policy step's
-    # prior is then (1 - w) log pi~. None: no such weight (the prior, if any, is log pi~ itself).
+    # params -> the learned weight w on the feature -log pi~ in the logits (NAIL's bce-prior estimator); the policy
+    # step's prior is then log pi~ - w feature(log pi~). None: no such weight (the prior, if any, is log pi~).
     logit_prior_weight: Callable[[Any], Array] | None = None
+    feature: Callable[[Array], Array] = lambda log_pi_tilde: log_pi_tilde  # log pi~ -> the logits' feature
 
 
 def check(algorithm: str, estimator: str, disentangled: bool) -> None:
@@ -89,11 +90,13 @@ def check(algorithm: str, estimator: str, disentangled: bool) -> None:
 def make_reward_model(algorithm: str, estimator: str, observation: Observation, policy: networks.TanhGaussianPolicy,
                       obs_mean: Array, obs_std: Array, obs_dim: int, act_dim: int, hidden=(256, 256),
                       gamma: float = 0.99, disentangled: bool = False,
-                      gradient_penalty_weight: float = 0.0, absorbing: bool = False) -> RewardModel:
+                      gradient_penalty_weight: float = 0.0, absorbing: bool = False,
+                      prior_feature_floor: float | None = None) -> RewardModel:
     """The reward model of `algorithm` (see the module table). The discriminator sees states standardised
     with the expert statistics (obs_mean, obs_std [S]); pi~ sees raw states, as the policy does. With
     `absorbing`, states carry DAC's indicator (nail_jax.rl.absorbing) and log pi~ is 0 at the absorbing
-    state, whose one action is chosen with probability 1 (in AIRL's logits and NAIL's r_lb alike)."""
+    state, whose one action is chosen with probability 1 (in AIRL's logits and NAIL's r_lb alike). The bce-prior
+    estimator's feature is log pi~ floored at `prior_feature_floor` nats (None: not floored)."""
     check(algorithm, estimator, disentangled)
     norm = lambda s: (s - obs_mean) / obs_std
 
@@ -142,6 +145,8 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
         state_reward = nu
 
     prior_feature = estimator == "bce-prior"
+    floor = prior_feature_floor
+    feature = (lambda lp: lp) if floor is None else (lambda lp: jnp.maximum(lp, floor))
     if prior_feature:  # params {"nu": the classifier's, "w": its weight on -log pi~}, w from 0 (plain BCE)
         base_init, base_nu, base_nu_single = init, nu, nu_single
         init = lambda key: {"nu": base_init(key), "w": jnp.zeros(())}
@@ -161,8 +166,8 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
         le, la = nu(params, expert), nu(params, agent)
         if airl or prior_feature:  # logits nu_bar - log pi~, Eq. airl_disc (bce-prior: nu - w log pi~)
             w = params["w"] if prior_feature else 1.0
-            le = losses.airl_logits(le, w * log_pi_tilde(pi_tilde_params, expert))
-            la = losses.airl_logits(la, w * log_pi_tilde(pi_tilde_params, agent))
+            le = losses.airl_logits(le, w * feature(log_pi_tilde(pi_tilde_params, expert)))
+            la = losses.airl_logits(la, w * feature(log_pi_tilde(pi_tilde_params, agent)))
         if kliep:
             obj = losses.kliep_loss(la, le)
             acc = 0.5 * (jnp.mean(le < 0) + jnp.mean(la > 0))  # nu ~ log p/q: expert below 0, agent above
@@ -173,14 +178,15 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
         return total, {"objective": obj, "accuracy": acc}
 
     if prior_feature:
-        def reward(params, b: Samples, pi_tilde_params):  # D + w log pi~; the (1 - w) log pi~ enters as the prior
+        def reward(params, b: Samples, pi_tilde_params):  # D + w feature; log pi~ - w feature enters as the prior
             return nu(params, b)
 
-        def r_lb(params, b: Samples, pi_tilde_params):  # D + log pi~ = nu + (1 - w) log pi~
+        def r_lb(params, b: Samples, pi_tilde_params):  # D + log pi~ = nu - w feature + log pi~
             lp = log_pi_tilde(pi_tilde_params, b)
-            return losses.lower_bound_reward(losses.airl_logits(nu(params, b), params["w"] * lp), lp)
+            return losses.lower_bound_reward(losses.airl_logits(nu(params, b), params["w"] * feature(lp)), lp)
 
-        return RewardModel("nail", init, loss, reward, reward, 1.0, log_prior, r_lb, lambda params: params["w"])
+        return RewardModel("nail", init, loss, reward, reward, 1.0, log_prior, r_lb, lambda params: params["w"],
+                           feature)
     if algorithm == "nail":
         sign = -1.0 if kliep else 1.0  # KLIEP's nu estimates log p/q: the log-ratio log q/p is -nu
 

@@ -92,6 +92,11 @@ class OnlineConfig:
     disc_lr: float = 3e-4
     disc_hidden: tuple = (256, 256)
     gradient_penalty_weight: float = 0.0
+    # The bce-prior estimator's feature log pi~(a|s), floored at this many nats (None: not floored). A narrow pi~
+    # gives the expert's actions log pi~ of -1e2 to -1e5: gradients on w so heavy-tailed that Adam moves it by a
+    # few percent of its learning rate per step (docs/online.md). Any function of (s, a) may be moved between the
+    # reward and the policy step's prior (Lemma Q_relations), so the floor changes the estimator only.
+    prior_feature_floor: float | None = None
     policy_steps: int = 800  # SAC gradient steps per iteration
     sac: sac_lib.SACConfig = sac_lib.SACConfig()
     eval_every: int = 1
@@ -179,6 +184,10 @@ def check_config(config: OnlineConfig) -> None:
                                    f"{config.algorithm} has no pi~ prior in its policy step)", config.kl_weight,
                                    "drop kl_weight or use algorithm='nail'"))
     hyperparameters.check_divides(config.iterations, config.eval_every)
+    if config.prior_feature_floor is not None and config.estimator != "bce-prior":
+        raise ConfigError(describe("prior_feature_floor", "None unless estimator='bce-prior' (it floors that "
+                                   "estimator's feature log pi~)", config.prior_feature_floor,
+                                   "drop prior_feature_floor or use estimator='bce-prior'"))
     if config.absorbing and config.fixed_horizon:
         raise ConfigError(describe("absorbing", "False when fixed_horizon is set (two remedies for the same bias: "
                                    "fixed_horizon removes termination, absorbing states price it)", True,
@@ -258,7 +267,7 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
     policy = networks.rl_policy(config.sac, act_dim)
     model = make_reward_model(config.algorithm, config.estimator, obs_model, policy, d.obs_mean, d.obs_std,
                               obs_dim, act_dim, config.disc_hidden, config.sac.gamma, config.disentangled,
-                              config.gradient_penalty_weight, config.absorbing)
+                              config.gradient_penalty_weight, config.absorbing, config.prior_feature_floor)
     # NAIL and AIRL solve the entropy-regularised problem E[r - log pi] exactly (alpha = 1); GAIL tunes alpha.
     # NAIL's alpha weighs log pi - log pi~, i.e. KL(pi || pi~), so kl_weight is its alpha.
     alpha = config.sac.fixed_alpha if model.entropy_alpha is None else model.entropy_alpha
@@ -278,7 +287,7 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
 
     def log_prior(obs, action, aux):
         lp = model.log_prior(aux[1], obs, action)
-        return lp if model.logit_prior_weight is None else (1.0 - model.logit_prior_weight(aux[0])) * lp
+        return lp if model.logit_prior_weight is None else lp - model.logit_prior_weight(aux[0]) * model.feature(lp)
 
     log_prior_fn = log_prior if model.log_prior is not None else None
 
