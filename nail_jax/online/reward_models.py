@@ -7,7 +7,7 @@ adds -alpha log pi itself (or -alpha (log pi - log pi~) when the model has a pri
 
   nail / bce    D(o) ~ log q/p~ (Eq. dre_classification)        r = D(o), prior pi~          alpha = 1
   nail / kliep  nu(o) ~ log p~/q (Eq. fgan_rkl_objective)       r = -nu(o), prior pi~        alpha = 1
-  nail / bce-prior  D(o) = nu(o) - w log pi~(a|s), w learned   r = nu(o), prior pi~^(1-w)   alpha = 1
+  nail / bce-prior  D(o) = nu(o) - w f(log pi~(a|s)), w learned   r = nu(o), prior log pi~ - w f   alpha = 1
   airl          logits nu_bar(o) - log pi~(a|s) (Eq. airl_disc)  r = nu_bar(o) (~ r_lb)       alpha = 1
   gail / bce    D(o), JS-GAN (Eq. GAN)                           r = -log(1 - sigmoid D)     alpha tuned
   gail / kliep  nu(o), f-GAN reverse KL                          r = -1 - nu(o)              alpha tuned
@@ -16,11 +16,12 @@ NAIL's objective E_{p^pi}[r_lb - log pi] with r_lb = r_adv + log pi~ (Eq. lb_obj
 E_{p^pi}[r_adv - (log pi - log pi~)]: by Lemma Q_relations the two soft Q-functions differ by exactly
 log pi~(a|s), so the policies and their improvement are identical, but log pi~ is then evaluated only at
 actions of the current policy instead of at old replay actions, where a narrow pi~ gives rewards of -100s.
-`lower_bound_reward` gives r_lb itself for reporting. The bce-prior estimator gives NAIL's classifier log pi~(a|s)
-as a feature with a learned weight w (from 0: plain BCE), since D ~ log q - log rho~ - log pi~ carries that term
-exactly and an MLP of o represents it poorly once pi~ narrows; w = 1 is AIRL's discriminator (Corollary AIRLisNAIL).
-Its w log pi~ part of D moves into the prior by the same lemma: r = D + w log pi~ = nu(o) at replay actions and
-(1 - w) log pi~ at the current policy's. pi~ is the frozen snapshot of the policy that produced
+`lower_bound_reward` gives r_lb itself for reporting. The bce-prior estimator gives NAIL's classifier the feature
+f = log pi~(a|s) (optionally floored) with a learned weight w (from 0: plain BCE), since D ~ log q - log rho~ - log pi~
+carries that term exactly, which an MLP of o may fail to represent once pi~ narrows; unfloored, w = 1 is AIRL's
+discriminator (Corollary AIRLisNAIL). Its w f part of D moves into the prior by the same lemma, which holds for any
+function of (s, a): r = D + w f = nu(o) at replay actions and log pi~ - w f at the current policy's. pi~ is the
+frozen snapshot of the policy that produced
 the agent samples. AIRL's `disentangled` option
 uses nu_bar(s, s') = f(s) + gamma h(s') - h(s), whose f(s) is the reward meant to transfer.
 """
@@ -145,8 +146,7 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
         state_reward = nu
 
     prior_feature = estimator == "bce-prior"
-    floor = prior_feature_floor
-    feature = (lambda lp: lp) if floor is None else (lambda lp: jnp.maximum(lp, floor))
+    feature = (lambda lp: lp) if prior_feature_floor is None else (lambda lp: jnp.maximum(lp, prior_feature_floor))
     if prior_feature:  # params {"nu": the classifier's, "w": its weight on -log pi~}, w from 0 (plain BCE)
         base_init, base_nu, base_nu_single = init, nu, nu_single
         init = lambda key: {"nu": base_init(key), "w": jnp.zeros(())}
