@@ -8,7 +8,7 @@ with nu held fixed, evaluates the discriminator's BCE objective on the whole dem
 iteration's agent transitions (the samples its last steps were drawn from, Algorithm 1) for w from 0 to 2, the
 minimising w on that grid, and the gradient dBCE/dw at the learned w over 64 minibatches of the run's batch size
 (mean, spread, and the share of minibatches whose gradient has the mean's sign), with the mean log pi~ of expert
-and agent samples. docs/online.md's bce-prior section has the answer for its halfcheetah run.
+and agent samples and Adam's moments of w's gradient (m, v, and m / sqrt(v), the step in units of the learning rate). docs/online.md's bce-prior section has the answer for its halfcheetah run.
 """
 import sys
 
@@ -61,13 +61,16 @@ def main(argv: list[str]) -> None:
 
     for i in range(keys.shape[0]):
         seed = jax.tree.map(lambda x: x[i], (carry.disc_params, carry.pi_tilde_params, carry.sac.buffer))
+        adam = carry.disc_opt[0]  # optax.adam's ScaleByAdamState
+        m, v = float(adam.mu["w"][i]), float(adam.nu["w"][i])
         curve, grads, lp_e, lp_a = jax.jit(seed_report)(*seed, jax.random.key(i))
         curve, grads, w = np.asarray(curve), np.asarray(grads), float(seed[0]["w"])
         sign = np.sign(grads.mean())
         print(f"seed {i}: w = {w:.4f}; BCE at w = " + ", ".join(f"{g}: {c:.4f}" for g, c in zip(GRID, curve))
               + f" (lowest at {GRID[int(np.argmin(curve))]}); dBCE/dw at w: mean {grads.mean():.2e}, std "
               f"{grads.std():.2e}, {np.mean(np.sign(grads) == sign):.0%} of minibatches of the mean's sign; mean "
-              f"log pi~ expert {float(lp_e):.2f}, agent {float(lp_a):.2f}", flush=True)
+              f"log pi~ expert {float(lp_e):.2f}, agent {float(lp_a):.2f}; Adam's m {m:.3g}, v {v:.3g}, m/sqrt(v) "
+              f"{m / np.sqrt(v):.3f}", flush=True)
 
 
 def _agent(buffer, rows: int) -> Samples:

@@ -93,7 +93,7 @@ class OnlineConfig:
     disc_hidden: tuple = (256, 256)
     gradient_penalty_weight: float = 0.0
     # The bce-prior estimator's feature log pi~(a|s), floored at this many nats (None: not floored). A narrow pi~
-    # gives the expert's actions log pi~ of -1e2 to -1e5: gradients on w so heavy-tailed that Adam moves it by a
+    # gives the expert's actions log pi~ of -46 to -2e5: gradients on w so heavy-tailed that Adam moves it by a
     # few percent of its learning rate per step (docs/online.md). Any function of (s, a) may be moved between the
     # reward and the policy step's prior (Lemma Q_relations), so the floor changes the estimator only.
     prior_feature_floor: float | None = None
