@@ -183,7 +183,8 @@ def test_kl_weight_weighs_nails_prior_term_and_transfer_keeps_the_frozen_rewards
 def test_bce_prior_estimator_is_plain_nail_at_w_0_and_airl_at_w_1(pointmass):
     """NAIL's bce-prior logits nu(o) - w log pi~(a|s): at w = 0 its loss and policy step are plain NAIL's with
     the BCE estimator D = nu, at w = 1 AIRL's (Corollary AIRLisNAIL: the prior's (1 - w) log pi~ vanishes);
-    trained, w moves off 0 and is logged, NaN for the other estimators."""
+    floored, the feature is max(log pi~, floor) in r_lb, and a floor is refused for the other estimators; trained, w
+    moves off 0 and is logged, NaN for the other estimators."""
     env, demos = pointmass
     kw = dict(iterations=2, eval_every=2, policy_steps=3, disc_steps=2)
     prior = online.make_program(tiny_config("nail", estimator="bce-prior", **kw), env, demos)
