@@ -221,7 +221,7 @@ def main(argv=None):
                 rows.append(dict(mode="sequential", rate=steps * seeds / total, compile_s=None))
             for r in rows:
                 r.update(algorithm=name, seeds=seeds, peak_bytes=peak_memory_bytes(), precision=args.precision,
-                         unroll=1, compute_dtype=args.compute_dtype if name != "bc" else "float32",
+                         unroll=1, compute_dtype=getattr(alg.config, "compute_dtype", "float32"),
                          pi_tilde_tables=uses_pi_tilde_tables(alg, d, args.batch_size))
                 report(r)
         if name != "onail":

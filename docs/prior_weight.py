@@ -8,7 +8,8 @@ with nu held fixed, evaluates the discriminator's BCE objective on the whole dem
 iteration's agent transitions (the samples its last steps were drawn from, Algorithm 1) for w from 0 to 2, the
 minimising w on that grid, and the gradient dBCE/dw at the learned w over 64 minibatches of the run's batch size
 (mean, spread, and the share of minibatches whose gradient has the mean's sign), with the mean log pi~ of expert
-and agent samples and Adam's moments of w's gradient (m, v, and m / sqrt(v), the step in units of the learning rate). docs/online.md's bce-prior section has the answer for its halfcheetah run.
+and agent samples and Adam's moments of w's gradient (m, v, and m / sqrt(v), the step in units of the learning
+rate). docs/online.md's bce-prior sections have the answers for their halfcheetah runs.
 """
 import sys
 
@@ -18,7 +19,7 @@ import numpy as np
 
 from experiments import common, online_common
 from nail_jax import checkpoint
-from nail_jax.online.reward_models import Samples
+from nail_jax.online.train import _sample, _samples  # the minibatch draw of training's discriminator steps
 from nail_jax.rl import replay
 
 GRID = (0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0)
@@ -38,22 +39,19 @@ def main(argv: list[str]) -> None:
     carry, extra = checkpoint.load(ckpt, common.carry_shape_of(program, keys, data))
     step = int(np.asarray(extra["history"][-1]["env_steps"]).reshape(-1)[0])
     rm, d, cfg = program.reward_model, program.data, program.config
-    expert = Samples(d.obs, d.action, d.next_obs, d.terminated)
+    expert = _samples(d)
     rows, batch = cfg.env_steps_per_iteration, cfg.disc_batch_size
     print(f"{ckpt}, written at env step {step}: BCE on {expert.obs.shape[0]} expert and the last {rows} agent "
           f"transitions, nu fixed")
 
     def seed_report(disc, pi_tilde, buffer, key):
-        agent = _agent(buffer, rows)
+        agent = _samples(replay.recent(buffer, rows)[0])
         bce = lambda w, e, a: rm.loss({"nu": disc["nu"], "w": w}, e, a, pi_tilde, key)[1]["objective"]
         curve = jnp.stack([bce(jnp.asarray(w), expert, agent) for w in GRID])
-        pick = lambda x, i: jax.tree.map(lambda v: v[i], x)
 
         def grad_on(k):
             ke, ka = jax.random.split(k)
-            e = pick(expert, jax.random.randint(ke, (batch,), 0, expert.obs.shape[0]))
-            a = pick(agent, jax.random.randint(ka, (batch,), 0, rows))
-            return jax.grad(bce)(disc["w"], e, a)
+            return jax.grad(bce)(disc["w"], _sample(expert, ke, batch), _sample(agent, ka, batch))
 
         grads = jax.vmap(grad_on)(jax.random.split(key, 64))
         lp = lambda b: rm.log_prior(pi_tilde, b.obs, b.action).mean()
@@ -71,11 +69,6 @@ def main(argv: list[str]) -> None:
               f"{grads.std():.2e}, {np.mean(np.sign(grads) == sign):.0%} of minibatches of the mean's sign; mean "
               f"log pi~ expert {float(lp_e):.2f}, agent {float(lp_a):.2f}; Adam's m {m:.3g}, v {v:.3g}, m/sqrt(v) "
               f"{m / np.sqrt(v):.3f}", flush=True)
-
-
-def _agent(buffer, rows: int) -> Samples:
-    t = replay.recent(buffer, rows)[0]
-    return Samples(t.obs, t.action, t.next_obs, t.terminated)
 
 
 if __name__ == "__main__":

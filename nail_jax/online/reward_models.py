@@ -68,10 +68,11 @@ class RewardModel(NamedTuple):
     entropy_alpha: float | None  # SAC's fixed alpha (1: the entropy-regularised objective) or None (tuned)
     log_prior: Callable[[Any, Array, Array], Array] | None  # (pi_tilde_params, obs, action) -> log pi~, or None
     lower_bound_reward: Callable[[Any, Samples, Any], Array]  # r_lb (NAIL, AIRL) or the adversarial reward
-    # params -> the learned weight w on the feature -log pi~ in the logits (NAIL's bce-prior estimator); the policy
-    # step's prior is then log pi~ - w feature(log pi~). None: no such weight (the prior, if any, is log pi~).
+    # params -> the learned weight w on the feature -log pi~ in the logits (NAIL's bce-prior estimator), or None
     logit_prior_weight: Callable[[Any], Array] | None = None
-    feature: Callable[[Array], Array] = lambda log_pi_tilde: log_pi_tilde  # log pi~ -> the logits' feature
+    # (params, pi_tilde_params, obs, action) -> the log-prior that SAC weighs against log pi at the current policy's
+    # actions, where it differs from log_prior (bce-prior: log pi~ - w f); None: log_prior itself
+    policy_prior: Callable[[Any, Any, Array, Array], Array] | None = None
 
 
 def check(algorithm: str, estimator: str, disentangled: bool) -> None:
@@ -185,8 +186,12 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
             lp = log_pi_tilde(pi_tilde_params, b)
             return losses.lower_bound_reward(losses.airl_logits(nu(params, b), params["w"] * feature(lp)), lp)
 
+        def policy_prior(params, pi_tilde_params, obs: Array, action: Array) -> Array:  # D's w f part moved here
+            lp = log_prior(pi_tilde_params, obs, action)
+            return lp - params["w"] * feature(lp)
+
         return RewardModel("nail", init, loss, reward, reward, 1.0, log_prior, r_lb, lambda params: params["w"],
-                           feature)
+                           policy_prior)
     if algorithm == "nail":
         sign = -1.0 if kliep else 1.0  # KLIEP's nu estimates log p/q: the log-ratio log q/p is -nu
 

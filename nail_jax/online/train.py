@@ -285,9 +285,10 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
         disc_params, pi_tilde = aux
         return reward_of(disc_params, _samples(b), pi_tilde)
 
+    prior = model.policy_prior or (lambda disc_params, pi_tilde, obs, action: model.log_prior(pi_tilde, obs, action))
+
     def log_prior(obs, action, aux):
-        lp = model.log_prior(aux[1], obs, action)
-        return lp if model.logit_prior_weight is None else lp - model.logit_prior_weight(aux[0]) * model.feature(lp)
+        return prior(*aux, obs, action)
 
     log_prior_fn = log_prior if model.log_prior is not None else None
 
