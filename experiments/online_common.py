@@ -80,6 +80,9 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
                        help="keep the policy's entropy above this many nats with a tuned multiplier on -log pi: a "
                             "number, 'auto' (minus the action dimension) or 'none'; NAIL's unstructured estimator "
                             "lets the entropy collapse without it")
+        p.add_argument("--floor-multiplier", choices=("log", "linear"), default=_ONLINE.entropy_floor_multiplier,
+                       help="the entropy floor's multiplier beta: 'log' (Adam on log beta: it can sink to ~0 above "
+                            "the floor and then rise too slowly) or 'linear' (Adam on beta, projected onto beta >= 0)")
     if algorithm == "nail":
         p.add_argument("--kl-weight", type=float, default=_ONLINE.kl_weight,
                        help="weight >= 1 on KL(pi || pi~) in the policy step (1: Algorithm 1; more: shorter, "
@@ -124,6 +127,7 @@ def make_config(algorithm: str, args, env_name: str, ds, act_dim: int) -> online
         warmup_steps=args.rollout_length if args.warmup_steps is None else args.warmup_steps, bc_steps=args.bc_steps,
         fixed_horizon=args.fixed_horizon, absorbing=args.absorbing,
         entropy_floor=-float(act_dim) if floor == "auto" else floor,
+        entropy_floor_multiplier=getattr(args, "floor_multiplier", _ONLINE.entropy_floor_multiplier),
         disc_steps=args.disc_steps, disc_window=args.disc_window,
         kl_weight=getattr(args, "kl_weight", _ONLINE.kl_weight),
         disc_batch_size=args.batch_size, disc_lr=args.disc_lr, disc_hidden=tuple(args.hidden),

@@ -5,6 +5,7 @@ with reward transfer."""
 import dataclasses
 import json
 
+import flax
 import jax
 import jax.flatten_util
 import jax.numpy as jnp
@@ -226,6 +227,36 @@ def test_bce_prior_estimator_is_plain_nail_at_w_0_and_airl_at_w_1(pointmass):
                                       .prior_weight)))
 
 
+def test_nail_policy_step_prior_is_exact_where_tanh_rounds_to_the_bound(pointmass):
+    """The prior that NAIL's policy step weighs against log pi at its own samples is log pi~ of their pre-tanh
+    value u (the change of variables that log pi uses too): at u = 0.3 it equals log pi~ of the action tanh(u); at
+    u = 10, where tanh(u) rounds to 1 in float32 and the action's atanh is clipped to 7.25, it keeps the analytic
+    value, which the action's log-prob misses by thousands of nats with pi~ narrow and centred at 10. The same
+    for the bce-prior estimator's prior log pi~ - w log pi~."""
+    env, demos = pointmass
+    obs = jnp.asarray(demos.transitions.obs[:4])
+    for estimator, w in (("bce", None), ("bce-prior", 0.5)):
+        program = online.make_program(tiny_config("nail", estimator=estimator, iterations=2, eval_every=2), env, demos)
+        carry, _ = program.init(jax.random.key(0), program.data)
+        policy, model = program.algorithm.policy, program.reward_model
+        flat = flax.traverse_util.flatten_dict(carry.pi_tilde_params)
+        last = max(k for k in flat if k[-1] == "bias")  # the output layer: [mean, raw log-std]
+        flat = {k: jnp.zeros_like(v) for k, v in flat.items()}
+        flat[last] = jnp.concatenate([jnp.full(2, 10.0), jnp.full(2, -10.0)])
+        pi_tilde = flax.traverse_util.unflatten_dict(flat)
+        params = carry.disc_params if w is None else {"nu": carry.disc_params["nu"], "w": jnp.asarray(w)}
+        scale = 1.0 if w is None else 1.0 - w
+        for u, exact_by_action in ((0.3, True), (10.0, False)):
+            u = jnp.full((4, 2), u)
+            exact = nj.distributions.log_prob_from_pre_tanh(u, *policy.apply(pi_tilde, obs))
+            by_action = model.log_prior(pi_tilde, obs, jnp.tanh(u))
+            np.testing.assert_allclose(model.policy_prior(params, pi_tilde, obs, u), scale * exact, rtol=1e-5)
+            if exact_by_action:
+                np.testing.assert_allclose(by_action, exact, rtol=1e-3)
+            else:
+                assert np.all(np.isfinite(exact)) and np.all(exact - by_action > 1e3), (exact, by_action)
+
+
 def test_entropy_floor_is_refused_for_gail(pointmass):
     env, demos = pointmass
     with pytest.raises(nj.ConfigError, match="entropy_floor.*GAIL"):
@@ -382,7 +413,7 @@ def _cli_config(algorithm, *flags):
     return make_config(algorithm, args, name, ds, env.action_size)
 
 
-def test_nail_cli_floors_the_entropy_at_minus_the_action_dimension_by_default():
+def test_nail_cli_floors_the_entropy_at_minus_the_action_dimension_by_default(pointmass):
     def floor(algorithm, *flags):
         return _cli_config(algorithm, *flags).entropy_floor
 
@@ -390,6 +421,10 @@ def test_nail_cli_floors_the_entropy_at_minus_the_action_dimension_by_default():
     assert floor("nail", "--entropy-floor=none") is None and floor("airl") is None
     with pytest.raises(SystemExit):
         floor("nail", "--entropy-floor=low")
+    # the floor's multiplier: log-parametrised unless asked, and the choice reaches the policy step's SAC
+    assert _cli_config("nail").entropy_floor_multiplier == "log"
+    config = _cli_config("nail", "--floor-multiplier=linear")
+    assert online.make_program(config, *pointmass).algorithm.config.entropy_floor_multiplier == "linear"
 
 
 def test_online_cli_passes_sac_flags_keeps_library_defaults_and_refuses_a_bad_tau():

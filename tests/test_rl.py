@@ -1,4 +1,5 @@
 """The vectorised env loop (true terminal observations, terminated vs truncated), the replay buffer, and SAC."""
+import math
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -147,29 +148,36 @@ def test_sac_state_types_are_stable_across_iterations():
     assert sig(s0) == sig(s1)
 
 
-def test_entropy_floor_holds_the_entropy_against_a_narrow_prior():
+@pytest.mark.parametrize("multiplier, lr", [("log", 3e-2), ("linear", 1e-1)])
+def test_entropy_floor_holds_the_entropy_against_a_narrow_prior(multiplier, lr):
     """With fixed alpha and a log prior, SAC minimises KL(pi || pi~) (zero reward here): a narrow pi~
-    (a Gaussian of std 0.05 at 0) pulls the entropy far below 0. An entropy floor at 0 nats stops it there,
-    with a positive multiplier; without the floor the entropy ends more than a nat lower."""
+    (a Gaussian of std 0.05 at 0, on the pre-tanh value) pulls the entropy far below 0. An entropy floor at 0 nats stops it there,
+    with a positive multiplier, in either parametrisation; without the floor the entropy ends more than a nat
+    lower. A floor far below the entropy leaves the linear multiplier at exactly 0 (the log one only tends to
+    it)."""
     env = nj.envs.make_env("pointmass")
-    log_prior = lambda obs, a, aux: -0.5 * jnp.sum((a / 0.05) ** 2, -1) - jnp.log(0.05 * jnp.sqrt(2 * jnp.pi))
+    log_prior = lambda obs, u, aux: -0.5 * jnp.sum((u / 0.05) ** 2, -1) - jnp.log(0.05 * jnp.sqrt(2 * jnp.pi))
 
     def final_entropy(floor):
         cfg = SACConfig(num_envs=4, episode_length=20, batch_size=64, buffer_size=400, updates_per_iteration=50,
-                        hidden=(16,), fixed_alpha=1.0, entropy_floor=floor, init_alpha=0.1, alpha_lr=3e-2,
-                        actor_lr=3e-3, critic_lr=3e-3)
+                        hidden=(16,), fixed_alpha=1.0, entropy_floor=floor, init_alpha=0.1, alpha_lr=lr,
+                        actor_lr=3e-3, critic_lr=3e-3, entropy_floor_multiplier=multiplier)
         sac = make_sac(cfg, env, lambda b, aux: jnp.zeros_like(b.reward), log_prior)
 
         def run(key):
             s = jax.lax.scan(lambda s, _: (sac.collect(s, True)[0], None), sac.init(key), None, length=20)[0]
-            return jax.lax.scan(lambda s, _: sac.update(s), s, None, length=12)[1]
+            return jax.lax.scan(lambda s, _: sac.update(s), s, None, length=12)
 
-        m = jax.jit(run)(jax.random.key(0))
-        return float(m["entropy"][-1]), float(m["alpha"][-1])
+        s, m = jax.jit(run)(jax.random.key(0))
+        return float(m["entropy"][-1]), float(m["alpha"][-1]), float(s.log_alpha)
 
-    free, alpha_free = final_entropy(None)
-    held, alpha_held = final_entropy(0.0)
+    free, alpha_free, _ = final_entropy(None)
+    held, alpha_held, _ = final_entropy(0.0)
     assert free < -1.0 and alpha_free == 1.0, (free, alpha_free)
     assert -0.2 < held < 0.2 and alpha_held > 10.0, (held, alpha_held)
+    above, _, parameter = final_entropy(-50.0)
+    assert above > -50.0 and (parameter == 0.0 if multiplier == "linear" else parameter < math.log(1e-3)), parameter
     with pytest.raises(nj.ConfigError, match="entropy_floor"):
         make_sac(SACConfig(entropy_floor=0.0), env)
+    with pytest.raises(nj.ConfigError, match="entropy_floor_multiplier: expected 'log' or 'linear'"):
+        make_sac(SACConfig(fixed_alpha=1.0, entropy_floor=0.0, entropy_floor_multiplier="exp"), env)

@@ -70,8 +70,9 @@ class RewardModel(NamedTuple):
     lower_bound_reward: Callable[[Any, Samples, Any], Array]  # r_lb (NAIL, AIRL) or the adversarial reward
     # params -> the learned weight w on the feature -log pi~ in the logits (NAIL's bce-prior estimator), or None
     logit_prior_weight: Callable[[Any], Array] | None = None
-    # (params, pi_tilde_params, obs, action) -> the log-prior that SAC weighs against log pi at the current policy's
-    # actions, where it differs from log_prior (bce-prior: log pi~ - w f); None: log_prior itself
+    # (params, pi_tilde_params, obs, pre_tanh) -> the log-prior that SAC weighs against log pi at the current policy's
+    # samples a = tanh(pre_tanh), from their pre-tanh values (exact where tanh rounds to ±1): log pi~ (bce-prior:
+    # log pi~ - w f); None where log_prior is None
     policy_prior: Callable[[Any, Any, Array, Array], Array] | None = None
 
 
@@ -104,6 +105,10 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
 
     def log_prior(pi_tilde_params, obs: Array, action: Array) -> Array:
         lp = distributions.log_prob(action, *policy.apply(pi_tilde_params, obs))
+        return absorbing_lib.single_action(obs, lp) if absorbing else lp
+
+    def log_prior_pre_tanh(pi_tilde_params, obs: Array, u: Array) -> Array:  # log pi~(tanh u | s)
+        lp = distributions.log_prob_from_pre_tanh(u, *policy.apply(pi_tilde_params, obs))
         return absorbing_lib.single_action(obs, lp) if absorbing else lp
 
     def log_pi_tilde(pi_tilde_params, b: Samples) -> Array:
@@ -186,8 +191,8 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
             lp = log_pi_tilde(pi_tilde_params, b)
             return losses.lower_bound_reward(losses.airl_logits(nu(params, b), params["w"] * feature(lp)), lp)
 
-        def policy_prior(params, pi_tilde_params, obs: Array, action: Array) -> Array:  # D's w f part moved here
-            lp = log_prior(pi_tilde_params, obs, action)
+        def policy_prior(params, pi_tilde_params, obs: Array, u: Array) -> Array:  # D's w f part moved here
+            lp = log_prior_pre_tanh(pi_tilde_params, obs, u)
             return lp - params["w"] * feature(lp)
 
         return RewardModel("nail", init, loss, reward, reward, 1.0, log_prior, r_lb, lambda params: params["w"],
@@ -201,7 +206,10 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
         def r_lb(params, b: Samples, pi_tilde_params):
             return losses.lower_bound_reward(sign * nu(params, b), log_pi_tilde(pi_tilde_params, b))
 
-        return RewardModel("nail", init, loss, reward, reward, 1.0, log_prior, r_lb)
+        def policy_prior(params, pi_tilde_params, obs: Array, u: Array) -> Array:
+            return log_prior_pre_tanh(pi_tilde_params, obs, u)
+
+        return RewardModel("nail", init, loss, reward, reward, 1.0, log_prior, r_lb, policy_prior=policy_prior)
     if airl:
         def reward(params, b: Samples, pi_tilde_params):  # nu_bar ~ r_lb; SAC adds the -log pi
             return nu(params, b)

@@ -74,6 +74,7 @@ class OnlineConfig:
     # entropy collapses (docs/online.md). The floor is inactive wherever the policy stays above it, e.g. at an expert
     # whose entropy is higher. GAIL tunes its alpha toward sac.target_entropy instead.
     entropy_floor: float | None = None
+    entropy_floor_multiplier: str = "log"  # its multiplier's parametrisation: see SACConfig
     disc_steps: int = 50
     # Iterations of agent transitions the discriminator draws from: 1 is Algorithm 1 (the fresh samples of pi~
     # alone); W > 1 draws from the last W iterations' rows of the replay buffer (the warm-up's random actions
@@ -278,17 +279,16 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
                                    config.entropy_floor, "set sac.target_entropy instead"))
     sac_cfg = dataclasses.replace(config.sac, episode_length=config.episode_length,
                                   updates_per_iteration=config.policy_steps, fixed_alpha=alpha,
-                                  entropy_floor=config.entropy_floor, absorbing=config.absorbing)
+                                  entropy_floor=config.entropy_floor,
+                                  entropy_floor_multiplier=config.entropy_floor_multiplier, absorbing=config.absorbing)
     reward_of = model.transfer_reward if transfer else model.reward
 
     def reward_fn(b: Transition, aux):
         disc_params, pi_tilde = aux
         return reward_of(disc_params, _samples(b), pi_tilde)
 
-    prior = model.policy_prior or (lambda disc_params, pi_tilde, obs, action: model.log_prior(pi_tilde, obs, action))
-
-    def log_prior(obs, action, aux):
-        return prior(*aux, obs, action)
+    def log_prior(obs, pre_tanh, aux):
+        return model.policy_prior(*aux, obs, pre_tanh)
 
     log_prior_fn = log_prior if model.log_prior is not None else None
 

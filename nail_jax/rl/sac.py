@@ -49,6 +49,12 @@ class SACConfig:
     # extra -beta log pi (held in log_alpha, starting at init_alpha). None: off. NAIL's KL(pi || pi~) term
     # alone lets the entropy drift down without bound once the estimator stops representing -log pi~.
     entropy_floor: float | None = None
+    # How the floor's multiplier is parametrised. "log": beta = exp(log_alpha), Adam on log beta; its steps are
+    # relative, so a long stretch above the floor drives beta to e^-30 or below, and it then takes as many steps to
+    # come back (a halfcheetah seed's entropy fell from -1.6 to -35 while beta stayed below 0.005: docs/online.md).
+    # "linear": log_alpha holds beta itself, Adam on beta projected onto beta >= 0: exactly 0 above the floor, and
+    # back to 1 within about 1 / alpha_lr steps of the entropy crossing it.
+    entropy_floor_multiplier: str = "log"
     reward_scale: float = 1.0
     log_std_max: float = 2.0
     # DAC's absorbing states (nail_jax.rl.absorbing): `env` observes (obs, indicator), terminal transitions are
@@ -59,8 +65,9 @@ class SACConfig:
 
 @struct.dataclass
 class SACState:
-    """SAC's whole state as one pytree: policy, twin critics (stacked) and their targets, log alpha, their
-    optimiser states, the replay buffer, the environments, the key and the env-step count.
+    """SAC's whole state as one pytree: policy, twin critics (stacked) and their targets, log alpha (with an
+    entropy floor: log beta, or beta itself if `entropy_floor_multiplier="linear"`), their optimiser states, the
+    replay buffer, the environments, the key and the env-step count.
     """
     policy_params: Any
     policy_opt: Any
@@ -89,10 +96,12 @@ class SAC(NamedTuple):
 
 def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Array] | None = None,
              log_prior_fn: Callable[[Array, Array, Any], Array] | None = None) -> SAC:
-    """SAC on `env`. `reward_fn(transition, aux)` replaces the environment reward; `log_prior_fn(obs, action,
-    aux) -> log pi~(action|obs)` turns the entropy bonus -alpha log pi into -alpha (log pi - log pi~), i.e.
+    """SAC on `env`. `reward_fn(transition, aux)` replaces the environment reward; `log_prior_fn(obs, pre_tanh,
+    aux) -> log pi~(tanh(pre_tanh)|obs)` turns the entropy bonus -alpha log pi into -alpha (log pi - log pi~), i.e.
     maximises E[sum_t gamma^t (r - alpha KL(pi || pi~))]. Both read the auxiliary pytree `aux` passed to
-    `update`. The prior is only ever evaluated at actions of the current policy, never at old buffer actions.
+    `update`. The prior is only ever evaluated at samples of the current policy, never at old buffer actions, and
+    it is given their pre-tanh values u: log pi and log pi~ then share the change of variables exactly, where
+    atanh(tanh(u)) in float32 loses u from |u| ~ 6 on and clips it at 7.25 (distributions.ACTION_CLIP_EPS).
     """
     hyperparameters.check(config)
     obs_dim, act_dim = env.observation_size, env.action_size
@@ -104,6 +113,10 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
         raise ConfigError(describe("entropy_floor", "None unless fixed_alpha is set (a tuned alpha already holds "
                                    "the entropy at target_entropy)", config.entropy_floor,
                                    "set target_entropy instead, or fix alpha"))
+    if config.entropy_floor_multiplier not in ("log", "linear"):
+        raise ConfigError(describe("entropy_floor_multiplier", "'log' or 'linear'", config.entropy_floor_multiplier,
+                                   "pass entropy_floor_multiplier='linear'"))
+    linear = floor and config.entropy_floor_multiplier == "linear"
     target_entropy = config.entropy_floor if floor else (
         -float(act_dim) if config.target_entropy is None else config.target_entropy)
     tuned = floor or config.fixed_alpha is None
@@ -117,7 +130,8 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
         pp = policy.init(k_pi, obs)
         qp = jax.vmap(lambda k: critic.init(k, obs, act))(jax.random.split(k_q, 2))
         alpha0 = config.init_alpha if tuned else config.fixed_alpha
-        log_alpha = jnp.log(jnp.asarray(alpha0, jnp.float32))  # strongly typed: a weak type would retrace
+        alpha0 = jnp.asarray(alpha0, jnp.float32)  # strongly typed: a weak type would retrace
+        log_alpha = alpha0 if linear else jnp.log(alpha0)
         example = Transition(jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)), jnp.zeros(1), jnp.zeros((1, obs_dim)),
                              jnp.zeros(1, bool), jnp.zeros(1, bool))
         return SACState(pp, pi_opt.init(pp), qp, q_opt.init(qp), qp, log_alpha, a_opt.init(log_alpha),
@@ -145,15 +159,16 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
         reward = b.reward if reward_fn is None else reward_fn(b, aux)
         reward = config.reward_scale * reward
         # alpha weighs [log pi - log pi~]; beta, the entropy floor's multiplier, an extra log pi
-        alpha, beta = (config.fixed_alpha, jnp.exp(state.log_alpha)) if floor else (jnp.exp(state.log_alpha), 0.0)
+        multiplier = state.log_alpha if linear else jnp.exp(state.log_alpha)
+        alpha, beta = (config.fixed_alpha, multiplier) if floor else (multiplier, 0.0)
 
-        def penalty(obs, a, logp):  # alpha [log pi - log pi~](a|s) + beta log pi(a|s)
-            log_ratio = logp if log_prior_fn is None else logp - log_prior_fn(obs, a, aux)
+        def penalty(obs, u, logp):  # alpha [log pi - log pi~](a|s) + beta log pi(a|s), a = tanh(u)
+            log_ratio = logp if log_prior_fn is None else logp - log_prior_fn(obs, u, aux)
             return alpha * log_ratio + beta * logp if floor else alpha * log_ratio
 
         # critic: r + gamma (1 - terminated) (min Q'(s', a') - penalty(s', a')), a' ~ pi
-        a_next, _, logp_next = distributions.sample(k_next, *policy.apply(state.policy_params, b.next_obs))
-        pen_next = penalty(b.next_obs, a_next, logp_next)
+        a_next, u_next, logp_next = distributions.sample(k_next, *policy.apply(state.policy_params, b.next_obs))
+        pen_next = penalty(b.next_obs, u_next, logp_next)
         if config.absorbing:  # from s_a only its zero action, at no log-prob cost: Q'(s_a, 0)
             a_next, pen_next = (absorbing.single_action(b.next_obs, x) for x in (a_next, pen_next))
         q_next = jnp.min(q_apply(state.target_q_params, b.next_obs, a_next), axis=0)
@@ -172,9 +187,9 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
         mean = (lambda x: absorbing.real_mean(b.obs, x)) if config.absorbing else jnp.mean
 
         def pi_loss(pp):
-            a, _, logp = distributions.sample(k_pi, *policy.apply(pp, b.obs))
+            a, u, logp = distributions.sample(k_pi, *policy.apply(pp, b.obs))
             q = jnp.min(q_apply(q_params, b.obs, a), axis=0)
-            return mean(penalty(b.obs, a, logp) - q), logp
+            return mean(penalty(b.obs, u, logp) - q), logp
 
         (pl, logp), pg = jax.value_and_grad(pi_loss, has_aux=True)(state.policy_params)
         upd, pi_opt_state = pi_opt.update(pg, state.policy_opt, state.policy_params)
@@ -183,9 +198,11 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
         log_alpha, alpha_opt_state = state.log_alpha, state.alpha_opt
         if tuned:
             entropy_gap = jax.lax.stop_gradient(mean(logp) + target_entropy)
-            ag = -entropy_gap  # d/dlog_alpha of -log_alpha * (log pi + target_entropy)
+            ag = -entropy_gap  # d/dx of -x (log pi + target_entropy), x = log alpha, log beta or beta
             upd, alpha_opt_state = a_opt.update(ag, state.alpha_opt, state.log_alpha)
             log_alpha = optax.apply_updates(state.log_alpha, upd)
+            if linear:
+                log_alpha = jnp.maximum(log_alpha, 0.0)
 
         target_q = optax.incremental_update(q_params, state.target_q_params, config.tau)
         new = state.replace(policy_params=policy_params, policy_opt=pi_opt_state, q_params=q_params, q_opt=q_opt_state,
