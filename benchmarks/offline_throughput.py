@@ -178,7 +178,8 @@ def main(argv=None):
 
     d = synthetic_data(args.dataset_size, args.obs_dim, args.act_dim)
     results = {"device": device_kind(), "jax": jax.__version__,
-               "host": platform.node(), "cpu": cpu_name(), "args": vars(args), "rows": []}
+               "host": platform.node(), "cpu": cpu_name(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+               "args": vars(args), "rows": []}
 
     def save():
         atomic_write_json(args.out, results)

@@ -1,5 +1,6 @@
 """Tiny end-to-end runs of each offline CLI on the CPU, and the CLI's error messages."""
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -192,6 +193,7 @@ def test_offline_benchmark_and_roofline_tiny_modes_write_their_tables(tmp_path, 
     assert ("onail", 2, "fused") in modes and ("onail", 2, "loop") in modes and ("onail", 2, "sequential") in modes
     assert ("onail", 2, "fused precision=tensorfloat32") in modes and ("onail", 2, "fused unroll=2") in modes
     assert all(r["rate"] > 0 for r in saved["rows"]) and saved["device"] == "CPU" and saved["cpu"].endswith(" cores")
+    assert saved["xla_flags"] == os.environ.get("XLA_FLAGS", "")  # which XLA flags the rates were measured under
     assert "seed-updates/s" in capsys.readouterr().out
     # --compute-dtype sets the sweep's dtype, and the variants that name no dtype of their own keep it
     bf = main(["--tiny", "--algorithms", "onail", "--seeds", "1", "--variant-precisions", "--variant-dtypes",
