@@ -150,18 +150,19 @@ def test_sac_state_types_are_stable_across_iterations():
 
 @pytest.mark.parametrize("multiplier, lr", [("log", 3e-2), ("linear", 1e-1)])
 def test_entropy_floor_holds_the_entropy_against_a_narrow_prior(multiplier, lr):
-    """With fixed alpha and a log prior, SAC minimises KL(pi || pi~) (zero reward here): a narrow pi~
-    (a Gaussian of std 0.05 at 0, on the pre-tanh value) pulls the entropy far below 0. An entropy floor at 0 nats stops it there,
-    with a positive multiplier, in either parametrisation; without the floor the entropy ends more than a nat
-    lower. A floor far below the entropy leaves the linear multiplier at exactly 0 (the log one only tends to
-    it)."""
+    """With fixed alpha and a log prior, SAC minimises KL(pi || pi~) (zero reward here): a narrow pi~ (a Gaussian
+    of std 0.05 at 0, on the pre-tanh value) pulls the entropy far below 0. An entropy floor at 0 nats stops it
+    there, with a positive multiplier, in either parametrisation; without the floor the entropy ends more than a
+    nat lower. A floor far below the entropy leaves the linear multiplier at exactly 0 (the log one only tends to
+    it). An unknown parametrisation, or 'linear' without a floor, is refused."""
     env = nj.envs.make_env("pointmass")
     log_prior = lambda obs, u, aux: -0.5 * jnp.sum((u / 0.05) ** 2, -1) - jnp.log(0.05 * jnp.sqrt(2 * jnp.pi))
 
     def final_entropy(floor):
         cfg = SACConfig(num_envs=4, episode_length=20, batch_size=64, buffer_size=400, updates_per_iteration=50,
                         hidden=(16,), fixed_alpha=1.0, entropy_floor=floor, init_alpha=0.1, alpha_lr=lr,
-                        actor_lr=3e-3, critic_lr=3e-3, entropy_floor_multiplier=multiplier)
+                        actor_lr=3e-3, critic_lr=3e-3,
+                        entropy_floor_multiplier="log" if floor is None else multiplier)
         sac = make_sac(cfg, env, lambda b, aux: jnp.zeros_like(b.reward), log_prior)
 
         def run(key):
@@ -181,3 +182,5 @@ def test_entropy_floor_holds_the_entropy_against_a_narrow_prior(multiplier, lr):
         make_sac(SACConfig(entropy_floor=0.0), env)
     with pytest.raises(nj.ConfigError, match="entropy_floor_multiplier: expected 'log' or 'linear'"):
         make_sac(SACConfig(fixed_alpha=1.0, entropy_floor=0.0, entropy_floor_multiplier="exp"), env)
+    with pytest.raises(nj.ConfigError, match="entropy_floor_multiplier: expected 'log' unless entropy_floor is set"):
+        make_sac(SACConfig(fixed_alpha=1.0, entropy_floor_multiplier="linear"), env)

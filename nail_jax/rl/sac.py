@@ -101,7 +101,7 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
     maximises E[sum_t gamma^t (r - alpha KL(pi || pi~))]. Both read the auxiliary pytree `aux` passed to
     `update`. The prior is only ever evaluated at samples of the current policy, never at old buffer actions, and
     it is given their pre-tanh values u: log pi and log pi~ then share the change of variables exactly, where
-    atanh(tanh(u)) in float32 loses u from |u| ~ 6 on and clips it at 7.25 (distributions.ACTION_CLIP_EPS).
+    atanh(tanh(u)) in float32 is off by 0.004 at u = 6 and clipped to 7.25 from u ~ 8 (distributions.ACTION_CLIP_EPS).
     """
     hyperparameters.check(config)
     obs_dim, act_dim = env.observation_size, env.action_size
@@ -116,7 +116,10 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
     if config.entropy_floor_multiplier not in ("log", "linear"):
         raise ConfigError(describe("entropy_floor_multiplier", "'log' or 'linear'", config.entropy_floor_multiplier,
                                    "pass entropy_floor_multiplier='linear'"))
-    linear = floor and config.entropy_floor_multiplier == "linear"
+    linear = config.entropy_floor_multiplier == "linear"
+    if linear and not floor:
+        raise ConfigError(describe("entropy_floor_multiplier", "'log' unless entropy_floor is set (it parametrises "
+                                   "the floor's multiplier)", "'linear'", "set entropy_floor, or drop the option"))
     target_entropy = config.entropy_floor if floor else (
         -float(act_dim) if config.target_entropy is None else config.target_entropy)
     tuned = floor or config.fixed_alpha is None
