@@ -50,13 +50,17 @@ def sample(key: Array, mean: Array, log_std: Array) -> tuple[Array, Array, Array
     return jnp.tanh(u), u, log_prob_from_pre_tanh(u, mean, log_std)
 
 
+def pre_tanh(action: Array, eps: float = ACTION_CLIP_EPS) -> Array:
+    """The pre-tanh value atanh(a) of given actions in [-1, 1], clipped to ±(1 - eps) first. [..., A] -> [..., A]."""
+    return jnp.arctanh(jnp.clip(action, -1.0 + eps, 1.0 - eps))
+
+
 def log_prob(action: Array, mean: Array, log_std: Array, eps: float = ACTION_CLIP_EPS) -> Array:
     """log pi(a|s) of given actions in [-1, 1] (e.g. expert data), clipped to ±(1 - eps) before atanh.
 
     Shapes [..., A] -> [...].
     """
-    a = jnp.clip(action, -1.0 + eps, 1.0 - eps)
-    return log_prob_from_pre_tanh(jnp.arctanh(a), mean, log_std)
+    return log_prob_from_pre_tanh(pre_tanh(action, eps), mean, log_std)
 
 
 def mode(mean: Array) -> Array:

@@ -103,13 +103,12 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
     check(algorithm, estimator, disentangled)
     norm = lambda s: (s - obs_mean) / obs_std
 
-    def log_prior(pi_tilde_params, obs: Array, action: Array) -> Array:
-        lp = distributions.log_prob(action, *policy.apply(pi_tilde_params, obs))
-        return absorbing_lib.single_action(obs, lp) if absorbing else lp
-
     def log_prior_pre_tanh(pi_tilde_params, obs: Array, u: Array) -> Array:  # log pi~(tanh u | s)
         lp = distributions.log_prob_from_pre_tanh(u, *policy.apply(pi_tilde_params, obs))
         return absorbing_lib.single_action(obs, lp) if absorbing else lp
+
+    def log_prior(pi_tilde_params, obs: Array, action: Array) -> Array:  # of stored actions: u recovered by atanh
+        return log_prior_pre_tanh(pi_tilde_params, obs, distributions.pre_tanh(action))
 
     def log_pi_tilde(pi_tilde_params, b: Samples) -> Array:
         return log_prior(pi_tilde_params, b.obs, b.action)

@@ -290,7 +290,7 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
     def log_prior(obs, pre_tanh, aux):
         return model.policy_prior(*aux, obs, pre_tanh)
 
-    log_prior_fn = log_prior if model.log_prior is not None else None
+    log_prior_fn = log_prior if model.policy_prior is not None else None
 
     train_env = envs_lib.WithoutTermination(env) if config.fixed_horizon else env
     sac = sac_lib.make_sac(sac_cfg, train_env, reward_fn, log_prior_fn)
