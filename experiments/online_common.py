@@ -60,13 +60,17 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     choices = online.reward_models.ESTIMATORS[algorithm]
     if len(choices) > 1:
         p.add_argument("--estimator", choices=list(choices), default=choices[0],
-                       help="density-ratio estimator: BCE logits, KLIEP, or BCE logits nu(o) - w log pi~(a|s) "
-                            "with w learned from 0 (bce-prior; w = 1 is AIRL's discriminator)" if algorithm == "nail"
+                       help="density-ratio estimator: BCE logits, KLIEP, or BCE logits nu(o) - w log pi~(a|s) with "
+                            "w learned from --prior-weight-init (bce-prior; w = 1 is AIRL's discriminator)"
+                       if algorithm == "nail"
                        else "bce: GAIL's JS discriminator; kliep: the f-GAN reverse-KL discriminator")
     if algorithm == "nail":
         p.add_argument("--prior-feature-floor", type=float, default=None,
                        help="with --estimator=bce-prior: floor the classifier's feature log pi~(a|s) at this many "
                             "nats (default: no floor), bounding the heavy-tailed gradient on its weight")
+        p.add_argument("--prior-weight-init", type=float, default=_ONLINE.prior_weight_init,
+                       help="with --estimator=bce-prior: the weight w on -log pi~ at the start (0: plain BCE logits; "
+                            "1: AIRL's discriminator, so that the run starts as AIRL's); w is learned from there")
     if algorithm == "airl":
         p.add_argument("--disentangled", action="store_true", help="nu_bar = f(s) + gamma h(s') - h(s)")
     p.add_argument("--fixed-horizon", action="store_true",
@@ -132,6 +136,7 @@ def make_config(algorithm: str, args, env_name: str, ds, act_dim: int) -> online
         kl_weight=getattr(args, "kl_weight", _ONLINE.kl_weight),
         disc_batch_size=args.batch_size, disc_lr=args.disc_lr, disc_hidden=tuple(args.hidden),
         gradient_penalty_weight=args.gradient_penalty, prior_feature_floor=getattr(args, "prior_feature_floor", None),
+        prior_weight_init=getattr(args, "prior_weight_init", _ONLINE.prior_weight_init),
         policy_steps=args.policy_steps,
         sac=sac, eval_every=eval_every, eval_episodes=args.eval_episodes, episode_length=int(episode_length),
         matmul_precision=args.matmul_precision, deferred_eval=args.deferred_eval)

@@ -184,8 +184,9 @@ def test_kl_weight_weighs_nails_prior_term_and_transfer_keeps_the_frozen_rewards
 def test_bce_prior_estimator_is_plain_nail_at_w_0_and_airl_at_w_1(pointmass):
     """NAIL's bce-prior logits nu(o) - w log pi~(a|s): at w = 0 its loss and policy step are plain NAIL's with
     the BCE estimator D = nu, at w = 1 AIRL's (Corollary AIRLisNAIL: the prior's (1 - w) log pi~ vanishes);
-    floored, the feature is max(log pi~, floor) in r_lb, and a floor is refused for the other estimators; trained, w
-    moves off 0 and is logged, NaN for the other estimators."""
+    floored, the feature is max(log pi~, floor) in r_lb, and a floor is refused for the other estimators; started
+    at w = 1 (prior_weight_init), the program's first SAC step is AIRL's; trained, w moves off 0 and is logged, NaN
+    for the other estimators."""
     env, demos = pointmass
     kw = dict(iterations=2, eval_every=2, policy_steps=3, disc_steps=2)
     prior = online.make_program(tiny_config("nail", estimator="bce-prior", **kw), env, demos)
@@ -218,6 +219,16 @@ def test_bce_prior_estimator_is_plain_nail_at_w_0_and_airl_at_w_1(pointmass):
                                - 0.25 * np.maximum(log_pi_tilde, -1.0), rtol=1e-5)
     with pytest.raises(nj.ConfigError, match="prior_feature_floor.*bce-prior"):
         online.make_train(tiny_config("nail", prior_feature_floor=-1.0, **kw), env, demos)
+    # started at w = 1, the program's first state and SAC step are AIRL's (ref, the loop's last); w 1 needs bce-prior
+    start = online.make_program(tiny_config("nail", estimator="bce-prior", prior_weight_init=1.0, **kw), env, demos)
+    c1, _ = start.init(key, start.data)
+    assert c1.disc_params["w"].dtype == jnp.float32 and float(c1.disc_params["w"]) == 1.0
+    np.testing.assert_array_equal(jax.flatten_util.ravel_pytree(c1.disc_params["nu"])[0],
+                                  jax.flatten_util.ravel_pytree(nu)[0])
+    np.testing.assert_allclose(flat(jax.jit(start.algorithm.update)(c1.sac, (c1.disc_params, pi_tilde))[0]),
+                               flat(s_ref), rtol=1e-5, atol=1e-6)
+    with pytest.raises(nj.ConfigError, match="prior_weight_init.*bce-prior"):
+        online.make_train(tiny_config("nail", prior_weight_init=1.0, **kw), env, demos)
 
     carry, m = jax.jit(online.make_train(prior.config, env, demos))(key)
     _assert_finite(carry, m)
@@ -425,6 +436,10 @@ def test_nail_cli_floors_the_entropy_at_minus_the_action_dimension_by_default(po
     assert _cli_config("nail").entropy_floor_multiplier == "log"
     config = _cli_config("nail", "--floor-multiplier=linear")
     assert online.make_program(config, *pointmass).algorithm.config.entropy_floor_multiplier == "linear"
+    # the bce-prior weight's start: 0 unless asked; 1 reaches the estimator's initial parameters
+    assert _cli_config("nail").prior_weight_init == 0.0
+    config = _cli_config("nail", "--estimator=bce-prior", "--prior-weight-init=1")
+    assert float(online.make_program(config, *pointmass).reward_model.init(jax.random.key(0))["w"]) == 1.0
 
 
 def test_online_cli_passes_sac_flags_keeps_library_defaults_and_refuses_a_bad_tau():

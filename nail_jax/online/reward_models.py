@@ -17,12 +17,11 @@ E_{p^pi}[r_adv - (log pi - log pi~)]: by Lemma Q_relations the two soft Q-functi
 log pi~(a|s), so the policies and their improvement are identical, but log pi~ is then evaluated only at
 actions of the current policy instead of at old replay actions, where a narrow pi~ gives rewards of -100s.
 `lower_bound_reward` gives r_lb itself for reporting. The bce-prior estimator gives NAIL's classifier the feature
-f = log pi~(a|s) (optionally floored) with a learned weight w (from 0: plain BCE), since D ~ log q - log rho~ - log pi~
-carries that term exactly, which an MLP of o may fail to represent once pi~ narrows; unfloored, w = 1 is AIRL's
-discriminator (Corollary AIRLisNAIL). Its w f part of D moves into the prior by the same lemma, which holds for any
-function of (s, a): r = D + w f = nu(o) at replay actions and log pi~ - w f at the current policy's. pi~ is the
-frozen snapshot of the policy that produced
-the agent samples. AIRL's `disentangled` option
+f = log pi~(a|s) (optionally floored) with a learned weight w (from 0: plain BCE, or from 1: AIRL's), since
+D ~ log q - log rho~ - log pi~ carries that term exactly, which an MLP of o may fail to represent once pi~ narrows;
+unfloored, w = 1 is AIRL's discriminator (Corollary AIRLisNAIL). Its w f part of D moves into the prior by the same
+lemma, which holds for any function of (s, a): r = D + w f = nu(o) at replay actions and log pi~ - w f at the current
+policy's. pi~ is the frozen snapshot of the policy that produced the agent samples. AIRL's `disentangled` option
 uses nu_bar(s, s') = f(s) + gamma h(s') - h(s), whose f(s) is the reward meant to transfer.
 """
 from __future__ import annotations
@@ -94,12 +93,13 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
                       obs_mean: Array, obs_std: Array, obs_dim: int, act_dim: int, hidden=(256, 256),
                       gamma: float = 0.99, disentangled: bool = False,
                       gradient_penalty_weight: float = 0.0, absorbing: bool = False,
-                      prior_feature_floor: float | None = None) -> RewardModel:
+                      prior_feature_floor: float | None = None, prior_weight_init: float = 0.0) -> RewardModel:
     """The reward model of `algorithm` (see the module table). The discriminator sees states standardised
     with the expert statistics (obs_mean, obs_std [S]); pi~ sees raw states, as the policy does. With
     `absorbing`, states carry DAC's indicator (nail_jax.rl.absorbing) and log pi~ is 0 at the absorbing
     state, whose one action is chosen with probability 1 (in AIRL's logits and NAIL's r_lb alike). The bce-prior
-    estimator's feature is log pi~ floored at `prior_feature_floor` nats (None: not floored)."""
+    estimator's feature is log pi~ floored at `prior_feature_floor` nats (None: not floored), its weight w starts at
+    `prior_weight_init` (0: plain BCE; 1: AIRL's logits nu - log pi~)."""
     check(algorithm, estimator, disentangled)
     norm = lambda s: (s - obs_mean) / obs_std
 
@@ -152,9 +152,9 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
 
     prior_feature = estimator == "bce-prior"
     feature = (lambda lp: lp) if prior_feature_floor is None else (lambda lp: jnp.maximum(lp, prior_feature_floor))
-    if prior_feature:  # params {"nu": the classifier's, "w": its weight on -log pi~}, w from 0 (plain BCE)
+    if prior_feature:  # params {"nu": the classifier's, "w": its weight on -log pi~}
         base_init, base_nu, base_nu_single = init, nu, nu_single
-        init = lambda key: {"nu": base_init(key), "w": jnp.zeros(())}
+        init = lambda key: {"nu": base_init(key), "w": jnp.asarray(prior_weight_init, jnp.float32)}
         nu = lambda params, b: base_nu(params["nu"], b)
         nu_single = lambda params, x: base_nu_single(params["nu"], x)
 

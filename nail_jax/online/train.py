@@ -98,6 +98,10 @@ class OnlineConfig:
     # few percent of its learning rate per step (docs/online.md). Any function of (s, a) may be moved between the
     # reward and the policy step's prior (Lemma Q_relations), so the floor changes the estimator only.
     prior_feature_floor: float | None = None
+    # The bce-prior estimator's weight w at initialisation: 0 starts from plain BCE logits, 1 from AIRL's
+    # discriminator nu - log pi~ (Corollary AIRLisNAIL), whose policy step then starts as AIRL's (prior log pi~ -
+    # w log pi~ = 0 unfloored); either way w is learned.
+    prior_weight_init: float = 0.0
     policy_steps: int = 800  # SAC gradient steps per iteration
     sac: sac_lib.SACConfig = sac_lib.SACConfig()
     eval_every: int = 1
@@ -189,6 +193,10 @@ def check_config(config: OnlineConfig) -> None:
         raise ConfigError(describe("prior_feature_floor", "None unless estimator='bce-prior' (it floors that "
                                    "estimator's feature log pi~)", config.prior_feature_floor,
                                    "drop prior_feature_floor or use estimator='bce-prior'"))
+    if config.prior_weight_init != 0.0 and config.estimator != "bce-prior":
+        raise ConfigError(describe("prior_weight_init", "0 unless estimator='bce-prior' (the initial weight of that "
+                                   "estimator's feature log pi~)", config.prior_weight_init,
+                                   "drop prior_weight_init or use estimator='bce-prior'"))
     if config.absorbing and config.fixed_horizon:
         raise ConfigError(describe("absorbing", "False when fixed_horizon is set (two remedies for the same bias: "
                                    "fixed_horizon removes termination, absorbing states price it)", True,
@@ -268,7 +276,8 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
     policy = networks.rl_policy(config.sac, act_dim)
     model = make_reward_model(config.algorithm, config.estimator, obs_model, policy, d.obs_mean, d.obs_std,
                               obs_dim, act_dim, config.disc_hidden, config.sac.gamma, config.disentangled,
-                              config.gradient_penalty_weight, config.absorbing, config.prior_feature_floor)
+                              config.gradient_penalty_weight, config.absorbing, config.prior_feature_floor,
+                              config.prior_weight_init)
     # NAIL and AIRL solve the entropy-regularised problem E[r - log pi] exactly (alpha = 1); GAIL tunes alpha.
     # NAIL's alpha weighs log pi - log pi~, i.e. KL(pi || pi~), so kl_weight is its alpha.
     alpha = config.sac.fixed_alpha if model.entropy_alpha is None else model.entropy_alpha
