@@ -189,14 +189,14 @@ def check_config(config: OnlineConfig) -> None:
                                    f"{config.algorithm} has no pi~ prior in its policy step)", config.kl_weight,
                                    "drop kl_weight or use algorithm='nail'"))
     hyperparameters.check_divides(config.iterations, config.eval_every)
-    if config.prior_feature_floor is not None and config.estimator != "bce-prior":
-        raise ConfigError(describe("prior_feature_floor", "None unless estimator='bce-prior' (it floors that "
-                                   "estimator's feature log pi~)", config.prior_feature_floor,
-                                   "drop prior_feature_floor or use estimator='bce-prior'"))
-    if config.prior_weight_init != 0.0 and config.estimator != "bce-prior":
-        raise ConfigError(describe("prior_weight_init", "0 unless estimator='bce-prior' (the initial weight of that "
-                                   "estimator's feature log pi~)", config.prior_weight_init,
-                                   "drop prior_weight_init or use estimator='bce-prior'"))
+    bce_prior_only = (  # (field, its unset value, that value as the message writes it, what the field does)
+        ("prior_feature_floor", None, "None", "it floors that estimator's feature log pi~"),
+        ("prior_weight_init", 0.0, "0", "the initial weight of that estimator's feature log pi~"))
+    for name, unset, unset_text, role in bce_prior_only:
+        value = getattr(config, name)
+        if value != unset and config.estimator != "bce-prior":
+            raise ConfigError(describe(name, f"{unset_text} unless estimator='bce-prior' ({role})", value,
+                                       f"drop {name} or use estimator='bce-prior'"))
     if config.absorbing and config.fixed_horizon:
         raise ConfigError(describe("absorbing", "False when fixed_horizon is set (two remedies for the same bias: "
                                    "fixed_horizon removes termination, absorbing states price it)", True,
