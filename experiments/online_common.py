@@ -71,6 +71,9 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
         p.add_argument("--prior-weight-init", type=float, default=_ONLINE.prior_weight_init,
                        help="with --estimator=bce-prior: the weight w on -log pi~ at the start (0: plain BCE logits; "
                             "1: AIRL's discriminator, so that the run starts as AIRL's); w is learned from there")
+        p.add_argument("--prior-weight-min", type=float, default=None,
+                       help="with --estimator=bce-prior: keep w at or above this (default: unbounded); near pi~ "
+                            "w is the policy step's entropy temperature, which a falling w lowers")
     if algorithm == "airl":
         p.add_argument("--disentangled", action="store_true", help="nu_bar = f(s) + gamma h(s') - h(s)")
     p.add_argument("--fixed-horizon", action="store_true",
@@ -137,6 +140,7 @@ def make_config(algorithm: str, args, env_name: str, ds, act_dim: int) -> online
         disc_batch_size=args.batch_size, disc_lr=args.disc_lr, disc_hidden=tuple(args.hidden),
         gradient_penalty_weight=args.gradient_penalty, prior_feature_floor=getattr(args, "prior_feature_floor", None),
         prior_weight_init=getattr(args, "prior_weight_init", _ONLINE.prior_weight_init),
+        prior_weight_min=getattr(args, "prior_weight_min", None),
         policy_steps=args.policy_steps,
         sac=sac, eval_every=eval_every, eval_episodes=args.eval_episodes, episode_length=int(episode_length),
         matmul_precision=args.matmul_precision, deferred_eval=args.deferred_eval)

@@ -186,7 +186,7 @@ def test_bce_prior_estimator_is_plain_nail_at_w_0_and_airl_at_w_1(pointmass):
     the BCE estimator D = nu, at w = 1 AIRL's (Corollary AIRLisNAIL: the prior's (1 - w) log pi~ vanishes);
     floored, the feature is max(log pi~, floor) in r_lb, and a floor is refused for the other estimators; started
     at w = 1 (prior_weight_init), the program's first SAC step is AIRL's; trained, w moves off 0 and is logged, NaN
-    for the other estimators."""
+    for the other estimators; bounded below (prior_weight_min), w is projected back onto the bound."""
     env, demos = pointmass
     kw = dict(iterations=2, eval_every=2, policy_steps=3, disc_steps=2)
     prior = online.make_program(tiny_config("nail", estimator="bce-prior", **kw), env, demos)
@@ -229,6 +229,17 @@ def test_bce_prior_estimator_is_plain_nail_at_w_0_and_airl_at_w_1(pointmass):
                                flat(s_ref), rtol=1e-5, atol=1e-6)
     with pytest.raises(nj.ConfigError, match="prior_weight_init.*bce-prior"):
         online.make_train(tiny_config("nail", prior_weight_init=1.0, **kw), env, demos)
+    # bounded below, w is projected onto [w_min, inf) after each discriminator step; it must start inside
+    assert prior.reward_model.project is None
+    bounded = tiny_config("nail", estimator="bce-prior", prior_weight_init=0.75, prior_weight_min=0.75, **kw)
+    project = online.make_program(bounded, env, demos).reward_model.project
+    assert [float(project({"nu": nu, "w": jnp.asarray(w)})["w"]) for w in (0.2, 0.75, 1.5)] == [0.75, 0.75, 1.5]
+    _, mb = jax.jit(online.make_train(bounded, env, demos))(key)  # unbounded, this run's w falls to 0.7488
+    assert np.all(np.asarray(mb.prior_weight)[1:] == np.float32(0.75))
+    with pytest.raises(nj.ConfigError, match="prior_weight_init: expected >= prior_weight_min = 0.75"):
+        online.make_train(dataclasses.replace(bounded, prior_weight_init=0.5), env, demos)
+    with pytest.raises(nj.ConfigError, match="prior_weight_min.*bce-prior"):
+        online.make_train(tiny_config("nail", prior_weight_min=0.5, **kw), env, demos)
 
     carry, m = jax.jit(online.make_train(prior.config, env, demos))(key)
     _assert_finite(carry, m)
@@ -440,6 +451,9 @@ def test_nail_cli_floors_the_entropy_at_minus_the_action_dimension_by_default(po
     assert _cli_config("nail").prior_weight_init == 0.0
     config = _cli_config("nail", "--estimator=bce-prior", "--prior-weight-init=1")
     assert float(online.make_program(config, *pointmass).reward_model.init(jax.random.key(0))["w"]) == 1.0
+    assert _cli_config("nail").prior_weight_min is None
+    assert _cli_config("nail", "--estimator=bce-prior", "--prior-weight-init=1",
+                       "--prior-weight-min=0.75").prior_weight_min == 0.75
 
 
 def test_online_cli_passes_sac_flags_keeps_library_defaults_and_refuses_a_bad_tau():

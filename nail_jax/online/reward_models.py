@@ -19,10 +19,12 @@ actions of the current policy instead of at old replay actions, where a narrow p
 `lower_bound_reward` gives r_lb itself for reporting. The bce-prior estimator gives NAIL's classifier the feature
 f = log pi~(a|s) (optionally floored) with a learned weight w (from 0: plain BCE, or from 1: AIRL's), since
 D ~ log q - log rho~ - log pi~ carries that term exactly, which an MLP of o may fail to represent once pi~ narrows;
-unfloored, w = 1 is AIRL's discriminator (Corollary AIRLisNAIL). Its w f part of D moves into the prior by the same
-lemma, which holds for any function of (s, a): r = D + w f = nu(o) at replay actions and log pi~ - w f at the current
-policy's. pi~ is the frozen snapshot of the policy that produced the agent samples. AIRL's `disentangled` option
-uses nu_bar(s, s') = f(s) + gamma h(s') - h(s), whose f(s) is the reward meant to transfer.
+unfloored, w = 1 is AIRL's discriminator (Corollary AIRLisNAIL); `project` may hold w at or above a bound, since
+near pi~ the policy step is entropy-regularised at temperature w (OnlineConfig.prior_weight_min). Its w f part of D
+moves into the prior by the same lemma, which holds for any function of (s, a): r = D + w f = nu(o) at replay actions
+and log pi~ - w f at the current policy's. pi~ is the frozen snapshot of the policy that produced the agent samples.
+AIRL's `disentangled` option uses nu_bar(s, s') = f(s) + gamma h(s') - h(s), whose f(s) is the reward meant to
+transfer.
 """
 from __future__ import annotations
 
@@ -73,6 +75,9 @@ class RewardModel(NamedTuple):
     # samples a = tanh(pre_tanh), from their pre-tanh values (exact where tanh rounds to ±1): log pi~ (bce-prior:
     # log pi~ - w f); None where log_prior is None
     policy_prior: Callable[[Any, Any, Array, Array], Array] | None = None
+    # params -> params projected onto the estimator's constraint set, applied after each of its optimiser's steps
+    # (bce-prior with a lower bound on w: w = max(w, w_min)); None where the parameters are unconstrained
+    project: Callable[[Any], Any] | None = None
 
 
 def check(algorithm: str, estimator: str, disentangled: bool) -> None:
@@ -93,13 +98,15 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
                       obs_mean: Array, obs_std: Array, obs_dim: int, act_dim: int, hidden=(256, 256),
                       gamma: float = 0.99, disentangled: bool = False,
                       gradient_penalty_weight: float = 0.0, absorbing: bool = False,
-                      prior_feature_floor: float | None = None, prior_weight_init: float = 0.0) -> RewardModel:
+                      prior_feature_floor: float | None = None, prior_weight_init: float = 0.0,
+                      prior_weight_min: float | None = None) -> RewardModel:
     """The reward model of `algorithm` (see the module table). The discriminator sees states standardised
     with the expert statistics (obs_mean, obs_std [S]); pi~ sees raw states, as the policy does. With
     `absorbing`, states carry DAC's indicator (nail_jax.rl.absorbing) and log pi~ is 0 at the absorbing
     state, whose one action is chosen with probability 1 (in AIRL's logits and NAIL's r_lb alike). The bce-prior
     estimator's feature is log pi~ floored at `prior_feature_floor` nats (None: not floored), its weight w starts at
-    `prior_weight_init` (0: plain BCE; 1: AIRL's logits nu - log pi~)."""
+    `prior_weight_init` (0: plain BCE; 1: AIRL's logits nu - log pi~) and is kept at or above `prior_weight_min`
+    (None: unbounded) by `project`."""
     check(algorithm, estimator, disentangled)
     norm = lambda s: (s - obs_mean) / obs_std
 
@@ -194,8 +201,10 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
             lp = log_prior_pre_tanh(pi_tilde_params, obs, u)
             return lp - params["w"] * feature(lp)
 
+        project = None if prior_weight_min is None else (
+            lambda params: {**params, "w": jnp.maximum(params["w"], prior_weight_min)})
         return RewardModel("nail", init, loss, reward, reward, 1.0, log_prior, r_lb, lambda params: params["w"],
-                           policy_prior)
+                           policy_prior, project)
     if algorithm == "nail":
         sign = -1.0 if kliep else 1.0  # KLIEP's nu estimates log p/q: the log-ratio log q/p is -nu
 

@@ -102,6 +102,12 @@ class OnlineConfig:
     # discriminator nu - log pi~ (Corollary AIRLisNAIL), whose policy step then starts as AIRL's (prior log pi~ -
     # w log pi~ = 0 unfloored); either way w is learned.
     prior_weight_init: float = 0.0
+    # The bce-prior estimator's lower bound on w (None: unbounded), kept by projection after each discriminator step.
+    # With pi near pi~ the policy step's objective E[nu + (1 - w) log pi~ - log pi] is entropy-regularised at
+    # temperature w (iterating pi <- pi~^(1 - w) exp(nu) / Z has the fixed point exp(nu / w) / Z), so a classifier
+    # that lowers w lowers the policy's entropy with it (docs/online.md). Every w gives a classifier of Algorithm 1's
+    # family, so the bound restricts the estimator only; at 1 the family is AIRL's and above.
+    prior_weight_min: float | None = None
     policy_steps: int = 800  # SAC gradient steps per iteration
     sac: sac_lib.SACConfig = sac_lib.SACConfig()
     eval_every: int = 1
@@ -191,12 +197,17 @@ def check_config(config: OnlineConfig) -> None:
     hyperparameters.check_divides(config.iterations, config.eval_every)
     bce_prior_only = (  # (field, its unset value, that value as the message writes it, what the field does)
         ("prior_feature_floor", None, "None", "it floors that estimator's feature log pi~"),
-        ("prior_weight_init", 0.0, "0", "the initial weight of that estimator's feature log pi~"))
+        ("prior_weight_init", 0.0, "0", "the initial weight of that estimator's feature log pi~"),
+        ("prior_weight_min", None, "None", "the lower bound on that estimator's weight on -log pi~"))
     for name, unset, unset_text, role in bce_prior_only:
         value = getattr(config, name)
         if value != unset and config.estimator != "bce-prior":
             raise ConfigError(describe(name, f"{unset_text} unless estimator='bce-prior' ({role})", value,
                                        f"drop {name} or use estimator='bce-prior'"))
+    if config.prior_weight_min is not None and config.prior_weight_init < config.prior_weight_min:
+        raise ConfigError(describe("prior_weight_init", f">= prior_weight_min = {config.prior_weight_min} (w starts "
+                                   "inside its bound)", config.prior_weight_init,
+                                   f"pass prior_weight_init={config.prior_weight_min} or lower prior_weight_min"))
     if config.absorbing and config.fixed_horizon:
         raise ConfigError(describe("absorbing", "False when fixed_horizon is set (two remedies for the same bias: "
                                    "fixed_horizon removes termination, absorbing states price it)", True,
@@ -277,7 +288,7 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
     model = make_reward_model(config.algorithm, config.estimator, obs_model, policy, d.obs_mean, d.obs_std,
                               obs_dim, act_dim, config.disc_hidden, config.sac.gamma, config.disentangled,
                               config.gradient_penalty_weight, config.absorbing, config.prior_feature_floor,
-                              config.prior_weight_init)
+                              config.prior_weight_init, config.prior_weight_min)
     # NAIL and AIRL solve the entropy-regularised problem E[r - log pi] exactly (alpha = 1); GAIL tunes alpha.
     # NAIL's alpha weighs log pi - log pi~, i.e. KL(pi || pi~), so kl_weight is its alpha.
     alpha = config.sac.fixed_alpha if model.entropy_alpha is None else model.entropy_alpha
@@ -304,6 +315,7 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
     train_env = envs_lib.WithoutTermination(env) if config.fixed_horizon else env
     sac = sac_lib.make_sac(sac_cfg, train_env, reward_fn, log_prior_fn)
     disc_opt = optax.adam(config.disc_lr)
+    project = model.project or (lambda p: p)
     identity = data_lib.Normalizer(jnp.zeros(obs_dim), jnp.ones(obs_dim))  # the policy sees raw states
     nan = jnp.full((), jnp.nan)
 
@@ -361,7 +373,7 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
                 p, o = c
                 (_, m), g = jax.value_and_grad(disc_loss, has_aux=True)(p, k)
                 u, o = disc_opt.update(g, o, p)
-                return (optax.apply_updates(p, u), o), m
+                return (project(optax.apply_updates(p, u)), o), m
 
             (disc_params, disc_state), dm = jax.lax.scan(disc_step, (disc_params, disc_state),
                                                          jax.random.split(k_disc, config.disc_steps))
