@@ -17,22 +17,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import common, online_common
-from nail_jax import checkpoint, networks
+from nail_jax import networks
 from nail_jax.online.reward_models import Samples
 from nail_jax.rl import absorbing, replay
+from run_checkpoint import load
 
 
 def main(run_dir: str, rows: int = 10_000) -> None:
-    algorithm = common.read_run_config(run_dir)["algorithm"]
-    parser = online_common.build_parser(algorithm, __doc__)
-    args = parser.parse_args(common.resume_argv(run_dir, algorithm, parser))
-    program = online_common.setup(algorithm, args).program
+    run = load(run_dir)
+    program = run.experiment.program
     if not program.config.absorbing:
         raise SystemExit(f"{run_dir}: not an --absorbing run; s_a exists only with --absorbing")
-    _, keys, data = common.seed_inputs(args, program)
-    carry, _ = checkpoint.load(f"{run_dir}/checkpoint.msgpack", common.carry_shape_of(program, keys, data))
-    c = jax.tree.map(lambda x: x[0], carry)  # seed 0
+    c = jax.tree.map(lambda x: x[0], run.carry)  # seed 0
     critic = networks.QCritic(tuple(program.config.sac.hidden))
     gamma = program.config.sac.gamma
 

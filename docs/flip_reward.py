@@ -18,26 +18,22 @@ import jax.numpy as jnp
 import numpy as np
 
 from halfcheetah_posture import EPISODES, make_rollouts, policy_file
-from experiments import common, online_common
-from nail_jax import checkpoint, envs
+from nail_jax import envs
 from nail_jax.online.reward_models import Samples
+from run_checkpoint import load
 
 
 def learned_reward(run_dir: str, ckpt: str):
     """(env, `terms(samples) -> (log q/p~, log pi~)` of seed 0 in `ckpt`, the env step it was written at,
     the demonstrations as Samples)."""
-    parser = online_common.build_parser("nail", "")
-    args = parser.parse_args(common.resume_argv(run_dir, "nail", parser))
-    exp = online_common.setup("nail", args)
-    program = exp.program
-    _, keys, data = common.seed_inputs(args, program)
-    carry, extra = checkpoint.load(ckpt, common.carry_shape_of(program, keys, data))
-    disc, pi_tilde = (jax.tree.map(lambda x: x[0], t) for t in (carry.disc_params, carry.pi_tilde_params))
+    run = load(run_dir, ckpt, "nail")
+    program = run.experiment.program
+    disc, pi_tilde = (jax.tree.map(lambda x: x[0], t) for t in (run.carry.disc_params, run.carry.pi_tilde_params))
     rm = program.reward_model
     terms = jax.jit(lambda b: (rm.reward(disc, b, pi_tilde), rm.log_prior(pi_tilde, b.obs, b.action)))
-    step = int(np.asarray(extra["history"][-1]["env_steps"]).reshape(-1)[0])
     d = program.data
-    return envs.make_env(exp.env_name, args.backend), terms, step, Samples(d.obs, d.action, d.next_obs, d.terminated)
+    return (envs.make_env(run.experiment.env_name, run.args.backend), terms, run.env_step,
+            Samples(d.obs, d.action, d.next_obs, d.terminated))
 
 
 def line(name: str, terms, b: Samples, upside: np.ndarray) -> str:

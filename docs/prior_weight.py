@@ -17,10 +17,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import common, online_common
-from nail_jax import checkpoint
 from nail_jax.online.train import _sample, _samples  # the minibatch draw of training's discriminator steps
 from nail_jax.rl import replay
+from run_checkpoint import load
 
 GRID = (0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0)
 
@@ -30,14 +29,10 @@ def main(argv: list[str]) -> None:
         raise SystemExit(__doc__.split("\n\n")[1])
     run_dir = argv[0]
     ckpt = argv[1] if len(argv) > 1 else f"{run_dir}/checkpoint.msgpack"
-    parser = online_common.build_parser("nail", "")
-    args = parser.parse_args(common.resume_argv(run_dir, "nail", parser))
-    if args.estimator != "bce-prior":
-        raise SystemExit(f"{run_dir} is a run of estimator {args.estimator!r}; this reads bce-prior runs")
-    program = online_common.setup("nail", args).program
-    _, keys, data = common.seed_inputs(args, program)
-    carry, extra = checkpoint.load(ckpt, common.carry_shape_of(program, keys, data))
-    step = int(np.asarray(extra["history"][-1]["env_steps"]).reshape(-1)[0])
+    run = load(run_dir, ckpt, "nail")
+    if run.args.estimator != "bce-prior":
+        raise SystemExit(f"{run_dir} is a run of estimator {run.args.estimator!r}; this reads bce-prior runs")
+    program, carry, keys, step = run.experiment.program, run.carry, run.carry.key, run.env_step
     rm, d, cfg = program.reward_model, program.data, program.config
     expert = _samples(d)
     rows, batch = cfg.env_steps_per_iteration, cfg.disc_batch_size
