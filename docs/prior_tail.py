@@ -33,6 +33,8 @@ def seed_terms(run, rows: int = 65536) -> list[dict]:
     cfg, sac = program.config, program.algorithm.config
     if cfg.estimator != "bce-prior":
         raise SystemExit(f"a run of estimator {cfg.estimator!r}; this reads bce-prior runs")
+    if cfg.absorbing:  # SAC's targets take s_a's one action there (rl.absorbing), which this does not rebuild
+        raise SystemExit("an --absorbing run; this reads runs without absorbing states")
     rm, policy = program.reward_model, program.algorithm.policy
     floor = -np.inf if cfg.prior_feature_floor is None else cfg.prior_feature_floor
     q_apply = jax.vmap(networks.QCritic(tuple(sac.hidden)).apply, in_axes=(0, None, None))
