@@ -21,7 +21,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from nail_jax import distributions, networks
-from nail_jax.online.reward_models import Samples
 from nail_jax.rl import replay
 from run_checkpoint import load
 
@@ -42,20 +41,15 @@ def seed_terms(run, rows: int = 65536) -> list[dict]:
     def one_seed(c, key):
         k_rows, k_next = jax.random.split(key)
         b = replay.sample(c.sac.buffer, k_rows, rows)
-        _, u, logp = distributions.sample(k_next, *policy.apply(c.sac.policy_params, b.next_obs))
+        t = program.algorithm.soft_target(c.sac, b, k_next, (c.disc_params, c.pi_tilde_params))  # SAC's own
+        u, logp = t.pre_tanh_next, t.log_prob_next
         lp_tilde = distributions.log_prob_from_pre_tanh(u, *policy.apply(c.pi_tilde_params, b.next_obs))
         prior = rm.policy_prior(c.disc_params, c.pi_tilde_params, b.next_obs, u)
-        m = c.sac.log_alpha
-        beta = (m if sac.entropy_floor_multiplier == "linear" else jnp.exp(m)) if sac.entropy_floor is not None else 0.0
-        penalty = sac.fixed_alpha * (logp - prior) + beta * logp
-        nu = rm.reward(c.disc_params, Samples(b.obs, b.action, b.next_obs, b.terminated), c.pi_tilde_params)
-        q_next = q_apply(c.sac.target_q_params, b.next_obs, jnp.tanh(u)).min(axis=0)
-        target = nu + sac.gamma * (1.0 - b.terminated.astype(jnp.float32)) * (q_next - penalty)
         q = q_apply(c.sac.q_params, b.obs, b.action)
         w = rm.logit_prior_weight(c.disc_params)
-        return dict(w=w, beta=beta, kl=jnp.mean(logp - lp_tilde), lp=lp_tilde, below=jnp.mean(lp_tilde < floor),
-                    prior=prior, unfloored=(1.0 - w) * lp_tilde, penalty=penalty, nu=nu, q_next=q_next,
-                    q_err=jnp.mean((q - target[None]) ** 2))
+        return dict(w=w, beta=t.beta, kl=jnp.mean(logp - lp_tilde), lp=lp_tilde, below=jnp.mean(lp_tilde < floor),
+                    prior=prior, unfloored=(1.0 - w) * lp_tilde, penalty=t.penalty_next, nu=t.reward,
+                    q_next=t.q_next, q_err=jnp.mean((q - t.target[None]) ** 2))
 
     report = jax.jit(one_seed)
     return [{k: np.asarray(v) for k, v in report(jax.tree.map(lambda x: x[i], run.carry), jax.random.key(i)).items()}

@@ -82,16 +82,34 @@ class SACState:
     env_steps: Array
 
 
+class SoftTarget(NamedTuple):
+    """The critic's soft target on a minibatch [B] and its parts: the weights alpha and beta (the entropy floor's
+    multiplier; 0 without a floor) []; the reward; a' ~ pi(.|s') as its pre-tanh value u' [B, A] with log pi(a'|s');
+    the penalty alpha [log pi - log pi~](a'|s') + beta log pi(a'|s'); min Q'(s', a') of the target critics;
+    target = reward + gamma (1 - terminated) (q_next - penalty)."""
+    alpha: Array
+    beta: Array
+    reward: Array
+    pre_tanh_next: Array
+    log_prob_next: Array
+    penalty_next: Array
+    q_next: Array
+    target: Array
+
+
 class SAC(NamedTuple):
     """SAC as pure functions: `init(key)`, `collect(state, random_actions)` (one vectorised env step into
     the buffer) and `update(state, aux)` (gradient steps on replayed transitions; `aux`, e.g. the
     discriminator and pi~ parameters, reaches the reward and log-prior functions given to `make_sac`).
+    `soft_target(state, batch, key, aux)` is the critic's target that `update` regresses on, with its parts
+    (for diagnostics: docs/prior_tail.py).
     """
     config: SACConfig
     policy: networks.TanhGaussianPolicy
     init: Callable[[Array], SACState]
     collect: Callable[..., tuple[SACState, Transition]]
     update: Callable[[SACState, Any], tuple[SACState, dict]]
+    soft_target: Callable[[SACState, Transition, Array, Any], SoftTarget]
 
 
 def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Array] | None = None,
@@ -154,29 +172,35 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
         return state.replace(env=env, buffer=replay.add(state.buffer, trans), key=k_next,
                              env_steps=state.env_steps + config.num_envs), trans
 
+    def weights(state: SACState) -> tuple[Array, Array]:
+        # alpha weighs [log pi - log pi~]; beta, the entropy floor's multiplier, an extra log pi
+        multiplier = state.log_alpha if linear else jnp.exp(state.log_alpha)
+        return (config.fixed_alpha, multiplier) if floor else (multiplier, 0.0)
+
+    def penalty(alpha, beta, aux, obs, u, logp):  # alpha [log pi - log pi~](a|s) + beta log pi(a|s), a = tanh(u)
+        log_ratio = logp if log_prior_fn is None else logp - log_prior_fn(obs, u, aux)
+        return alpha * log_ratio + beta * logp if floor else alpha * log_ratio
+
+    def soft_target(state: SACState, b: Transition, key: Array, aux) -> SoftTarget:
+        """The critic's target r + gamma (1 - terminated) (min Q'(s', a') - penalty(s', a')), a' ~ pi, on `b`."""
+        reward = b.reward if reward_fn is None else reward_fn(b, aux)
+        reward = config.reward_scale * reward
+        a_next, u_next, logp_next = distributions.sample(key, *policy.apply(state.policy_params, b.next_obs))
+        alpha, beta = weights(state)
+        pen_next = penalty(alpha, beta, aux, b.next_obs, u_next, logp_next)
+        if config.absorbing:  # from s_a only its zero action, at no log-prob cost: Q'(s_a, 0)
+            a_next, pen_next = (absorbing.single_action(b.next_obs, x) for x in (a_next, pen_next))
+        q_next = jnp.min(q_apply(state.target_q_params, b.next_obs, a_next), axis=0)
+        target = reward + config.gamma * (1.0 - b.terminated.astype(jnp.float32)) * (q_next - pen_next)
+        return SoftTarget(alpha, beta, reward, u_next, logp_next, pen_next, q_next, target)
+
     def one_update(state: SACState, key: Array, aux, num_absorbing):
         k_batch, k_next, k_pi = jax.random.split(key, 3)
         b: Transition = replay.sample(state.buffer, k_batch, config.batch_size)
         if config.absorbing:  # a key of its own only here: without absorbing states every draw stays as it was
             b = absorbing.mix_self_loops(b, jax.random.fold_in(k_batch, 1), num_absorbing, state.buffer.size)
-        reward = b.reward if reward_fn is None else reward_fn(b, aux)
-        reward = config.reward_scale * reward
-        # alpha weighs [log pi - log pi~]; beta, the entropy floor's multiplier, an extra log pi
-        multiplier = state.log_alpha if linear else jnp.exp(state.log_alpha)
-        alpha, beta = (config.fixed_alpha, multiplier) if floor else (multiplier, 0.0)
-
-        def penalty(obs, u, logp):  # alpha [log pi - log pi~](a|s) + beta log pi(a|s), a = tanh(u)
-            log_ratio = logp if log_prior_fn is None else logp - log_prior_fn(obs, u, aux)
-            return alpha * log_ratio + beta * logp if floor else alpha * log_ratio
-
-        # critic: r + gamma (1 - terminated) (min Q'(s', a') - penalty(s', a')), a' ~ pi
-        a_next, u_next, logp_next = distributions.sample(k_next, *policy.apply(state.policy_params, b.next_obs))
-        pen_next = penalty(b.next_obs, u_next, logp_next)
-        if config.absorbing:  # from s_a only its zero action, at no log-prob cost: Q'(s_a, 0)
-            a_next, pen_next = (absorbing.single_action(b.next_obs, x) for x in (a_next, pen_next))
-        q_next = jnp.min(q_apply(state.target_q_params, b.next_obs, a_next), axis=0)
-        target = reward + config.gamma * (1.0 - b.terminated.astype(jnp.float32)) * (q_next - pen_next)
-        target = jax.lax.stop_gradient(target)
+        alpha, beta = weights(state)
+        target = jax.lax.stop_gradient(soft_target(state, b, k_next, aux).target)
 
         def q_loss(qp):
             q = q_apply(qp, b.obs, b.action)
@@ -192,7 +216,7 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
         def pi_loss(pp):
             a, u, logp = distributions.sample(k_pi, *policy.apply(pp, b.obs))
             q = jnp.min(q_apply(q_params, b.obs, a), axis=0)
-            return mean(penalty(b.obs, u, logp) - q), logp
+            return mean(penalty(alpha, beta, aux, b.obs, u, logp) - q), logp
 
         (pl, logp), pg = jax.value_and_grad(pi_loss, has_aux=True)(state.policy_params)
         upd, pi_opt_state = pi_opt.update(pg, state.policy_opt, state.policy_params)
@@ -223,4 +247,4 @@ def make_sac(config: SACConfig, env, reward_fn: Callable[[Transition, Any], Arra
                                  jax.random.split(k_upd, config.updates_per_iteration))
         return state, jax.tree.map(jnp.mean, ms)
 
-    return SAC(config, policy, init, collect, update)
+    return SAC(config, policy, init, collect, update, soft_target)
