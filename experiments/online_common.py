@@ -79,6 +79,10 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--fixed-horizon", action="store_true",
                    help="train in environments without early termination (episodes end only at the time limit), "
                         "so that a negative learned reward cannot be escaped by falling; evaluation keeps it")
+    p.add_argument("--truncate-termination", action="store_true",
+                   help="train with an early termination stored as a time limit instead: the episode resets there "
+                        "and its last step is bootstrapped from s', so a fall neither ends the value at 0 nor "
+                        "goes on from the fallen state; evaluation keeps the termination")
     p.add_argument("--absorbing", action="store_true",
                    help="DAC's absorbing states instead: termination stays, a terminal transition of the agent or "
                         "the expert leads into an absorbing state, and the discriminator learns its reward")
@@ -132,7 +136,7 @@ def make_config(algorithm: str, args, env_name: str, ds, act_dim: int) -> online
         disentangled=getattr(args, "disentangled", False), iterations=iterations,
         rollout_length=args.rollout_length,
         warmup_steps=args.rollout_length if args.warmup_steps is None else args.warmup_steps, bc_steps=args.bc_steps,
-        fixed_horizon=args.fixed_horizon, absorbing=args.absorbing,
+        fixed_horizon=args.fixed_horizon, truncate_termination=args.truncate_termination, absorbing=args.absorbing,
         entropy_floor=-float(act_dim) if floor == "auto" else floor,
         entropy_floor_multiplier=getattr(args, "floor_multiplier", _ONLINE.entropy_floor_multiplier),
         disc_steps=args.disc_steps, disc_window=args.disc_window,

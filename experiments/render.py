@@ -14,6 +14,7 @@ import argparse
 import json
 import os
 import sys
+from typing import NamedTuple
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -25,8 +26,17 @@ from experiments.argtypes import nonnegative_int, positive_int  # noqa: E402
 from nail_jax.errors import NailError, describe  # noqa: E402
 
 
-def rollout_states(env, act, key, steps: int, deterministic: bool):
-    """(qpos [T, nq], qvel [T, nv], return) of one episode, stopped at the first `done`."""
+class Episode(NamedTuple):
+    """One rollout: the physics states before each step (qpos [T, nq], qvel [T, nv]), the summed reward, and
+    the qpos [nq] after the last step (the terminal state where the episode ended in a `done`)."""
+    qpos: np.ndarray
+    qvel: np.ndarray
+    ret: float
+    last_qpos: np.ndarray
+
+
+def rollout_states(env, act, key, steps: int, deterministic: bool) -> Episode:
+    """The `Episode` of one rollout of at most `steps` steps, stopped at the first `done`."""
     reset, step = jax.jit(env.reset), jax.jit(env.step)
     k_reset, key = jax.random.split(key)
     state = reset(k_reset)
@@ -39,7 +49,7 @@ def rollout_states(env, act, key, steps: int, deterministic: bool):
         ret += float(state.reward)
         if float(state.done) > 0:
             break
-    return np.stack(qs), np.stack(vs), ret
+    return Episode(np.stack(qs), np.stack(vs), ret, np.asarray(state.pipeline_state.q))
 
 
 def render_frames(mj_model, qpos, qvel, width: int, height: int) -> list[np.ndarray]:
@@ -121,7 +131,7 @@ def main(argv=None) -> int:
                             f"found {env_name!r}, which has no MuJoCo model to draw.")
         env = nj.envs.make_env(env_name, args.backend or cfg.get("backend", "mjx"))
         act = nj.load_policy(policy_path, seed_index=args.seed_index)
-        qpos, qvel, ret = rollout_states(env, act, jax.random.key(args.seed), args.steps, args.deterministic)
+        qpos, qvel, ret, _ = rollout_states(env, act, jax.random.key(args.seed), args.steps, args.deterministic)
         frames = render_frames(env.sys.mj_model, qpos, qvel, args.width, args.height)
         out = args.out or os.path.join(args.run_dir or ".", "rollout.gif")
         write_video(frames, out, args.fps)

@@ -96,14 +96,21 @@ def test_online_run_with_absorbing_states_on_a_terminating_env():
     np.testing.assert_array_equal(np.asarray(mt.stochastic_return), 3.0)
 
 
-def test_absorbing_states_exclude_a_fixed_horizon_and_have_a_cli_flag():
+def test_absorbing_states_a_fixed_horizon_and_truncated_termination_exclude_each_other_and_have_cli_flags():
     env = CounterEnv(end=3)
     demos = nj.data.from_trajectories(np.zeros((2, 4, 1)), np.zeros((2, 3, 1)))
     with pytest.raises(nj.ConfigError, match="absorbing: expected False when fixed_horizon is set"):
         online.make_train(tiny_config("nail", absorbing=True, fixed_horizon=True), env, demos)
+    with pytest.raises(nj.ConfigError, match="absorbing: expected False when truncate_termination is set"):
+        online.make_train(tiny_config("nail", absorbing=True, truncate_termination=True), env, demos)
+    with pytest.raises(nj.ConfigError, match="truncate_termination: expected False when fixed_horizon is set"):
+        online.make_train(tiny_config("airl", truncate_termination=True, fixed_horizon=True), env, demos)
     args = build_parser("nail", "").parse_args(["--env=pointmass", "--absorbing"])
     cfg = make_config("nail", args, "pointmass", nj.load_demos("pointmass"), 2)
     assert cfg.absorbing and not cfg.fixed_horizon and dataclasses.replace(cfg, absorbing=False) != cfg
+    args = build_parser("airl", "").parse_args(["--env=pointmass", "--truncate-termination"])
+    cfg = make_config("airl", args, "pointmass", nj.load_demos("pointmass"), 2)
+    assert cfg.truncate_termination and not cfg.absorbing and not cfg.fixed_horizon
 
 
 def test_a_saved_absorbing_policy_takes_raw_observations(tmp_path):

@@ -212,7 +212,7 @@ def test_brax_gymnasium_adapter_and_headless_render(tmp_path, capsys):
     assert render.main([str(tmp_path / "nowhere")]) == 2  # a folder without a run: a one-line error
     assert "RUN_DIR: expected a run folder holding config.json" in capsys.readouterr().err
     act = nj.load_policy(nj.data.bundled_path("hopper").replace(".npz", "_expert.msgpack"))
-    qpos, qvel, _ = render.rollout_states(env._env, act, jax.random.key(0), 5, True)
+    qpos, qvel, _, _ = render.rollout_states(env._env, act, jax.random.key(0), 5, True)
     frames = render.render_frames(env._env.sys.mj_model, qpos, qvel, 64, 48)
     assert len(frames) == 5 and frames[0].shape == (48, 64, 3) and frames[0].std() > 0
     render.write_video(frames, str(tmp_path / "r.gif"), 10)

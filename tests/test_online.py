@@ -369,21 +369,26 @@ def test_true_terminal_observation_reaches_the_buffer_and_the_discriminator():
     assert not np.asarray(buf.data.truncated[:n]).any()
 
 
-def test_fixed_horizon_trains_without_termination_and_evaluates_with_it():
-    """With fixed_horizon the training episodes of CounterEnv(end=3) run to the time limit (t = 5 here):
-    nothing in the buffer is terminated, the time-limit steps are truncated; the evaluation episode (of
-    reward 1 per step) still ends at the env's own termination, after 3 steps."""
+@pytest.mark.parametrize("mode", ["fixed_horizon", "truncate_termination"])
+def test_fixed_horizon_and_truncated_termination_train_without_terminal_steps_and_evaluate_with_them(mode):
+    """With fixed_horizon the training episodes of CounterEnv(end=3) run to the time limit (t = 5 here); with
+    truncate_termination they end at the env's termination (t = 3) as at a time limit. Either way nothing in the
+    buffer is terminated and the episodes' last steps are truncated; the evaluation episode (of reward 1 per
+    step) still ends at the env's own termination, after 3 steps."""
     env = CounterEnv(end=3)
     obs = np.stack([np.arange(100.0, 104.0)] * 4)[..., None]
     demos = nj.data.from_trajectories(obs, np.zeros((4, 3, 1)), terminated_last=np.ones(4, bool))
     cfg = tiny_config("airl", iterations=1, eval_every=1, rollout_length=7, warmup_steps=0, disc_steps=2,
-                      policy_steps=2, episode_length=5, eval_episodes=1, fixed_horizon=True,
+                      policy_steps=2, episode_length=5, eval_episodes=1, **{mode: True},
                       sac=SACConfig(num_envs=2, batch_size=8, buffer_size=64, hidden=(8,)))
     carry, m = jax.jit(online.make_train(cfg, env, demos))(jax.random.key(0))
     n = int(carry.sac.buffer.size)
     data = carry.sac.buffer.data
-    assert not np.asarray(data.terminated[:n]).any()
-    np.testing.assert_array_equal(np.asarray(data.next_obs[:n, 0])[np.asarray(data.truncated[:n])], 105.0)
+    last = 105.0 if mode == "fixed_horizon" else 103.0
+    truncated = np.asarray(data.truncated[:n])
+    assert not np.asarray(data.terminated[:n]).any() and truncated.any()
+    np.testing.assert_array_equal(np.asarray(data.next_obs[:n, 0])[truncated], last)
+    np.testing.assert_array_equal(np.asarray(data.next_obs[:n, 0]), np.asarray(data.obs[:n, 0]) + 1.0)
     np.testing.assert_array_equal(np.asarray(m.stochastic_return), 3.0)
 
 

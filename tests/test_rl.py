@@ -65,6 +65,17 @@ def test_time_limit_is_truncation():
     np.testing.assert_array_equal(tr.next_obs[:, 0, 0], [101, 102, 101, 102])
 
 
+def test_termination_as_truncation_resets_there_and_bootstraps():
+    """envs.TerminationAsTruncation: the episode still ends and resets at the env's termination, with the true
+    s' = 103 kept, but the step is stored as truncated (bootstrapped), never as terminated."""
+    vs, tr = _run(nj.envs.TerminationAsTruncation(CounterEnv(end=3)), episode_length=10, steps=5)
+    np.testing.assert_array_equal(tr.next_obs[:, 0, 0], [101, 102, 103, 101, 102])
+    np.testing.assert_array_equal(tr.obs[:, 0, 0], [100, 101, 102, 100, 101])
+    np.testing.assert_array_equal(tr.truncated[:, 0], [0, 0, 1, 0, 0])
+    assert not tr.terminated.any()
+    np.testing.assert_allclose(vs.last_return, [3.0, 3.0])
+
+
 def test_replay_buffer_wraps_around_and_samples_written_rows():
     ex = {"x": jnp.zeros((2, 3))}
     buf = replay.init(ex, 6)

@@ -1,6 +1,7 @@
 """The docs/ scripts that read a finished online run back (docs/run_checkpoint.py and the diagnostics built on it)
-on a tiny NAIL run of the point mass, so that they cannot rot: the run's state comes back whole, and
-docs/prior_tail.py's decomposition of the policy step's prior matches the formula its docstring states."""
+on a tiny NAIL run of the point mass, so that they cannot rot: the run's state comes back whole,
+docs/prior_tail.py's decomposition of the policy step's prior matches the formula its docstring states, and
+docs/reward_features.py reads the agent's latest rows; and docs/episode_lengths.py's account of an episode's end."""
 import sys
 from pathlib import Path
 
@@ -39,4 +40,32 @@ def test_prior_tail_reads_a_bce_prior_run_and_its_prior_is_the_floored_formula(t
     prior_weight.main([str(out)])
     printed = capsys.readouterr().out
     assert "seed 0: w = " in printed and "seed 1: w = " in printed
-    sys.modules.pop("prior_tail"), sys.modules.pop("prior_weight"), sys.modules.pop("run_checkpoint")
+    # docs/reward_features.py on the same run: the agent's latest rows, and r's change per feature set to the
+    # expert's mean, which moving nothing (a feature already at the expert's mean) would leave at 0
+    import reward_features
+
+    d = run.experiment.program.data
+    for t in reward_features.seed_terms(run, rows=64):
+        assert t["obs"].shape == (64, 4) and t["gain"].shape == (4,) and np.all(np.isfinite(t["gain"]))
+        np.testing.assert_allclose(t["z_agent"], (t["obs"].mean(0) - d.obs_mean) / d.obs_std, rtol=1e-4, atol=1e-4)
+        assert np.isfinite(np.corrcoef(t["r_agent"], t["true_reward"])[0, 1])
+    reward_features.main([str(out), "", "64"])
+    assert "seed 1: r on the agent's rows" in capsys.readouterr().out
+    for m in ("prior_tail", "prior_weight", "reward_features", "run_checkpoint"):
+        sys.modules.pop(m)
+
+
+def test_episode_lengths_names_which_side_of_the_healthy_range_an_episode_ended(monkeypatch):
+    from types import SimpleNamespace
+
+    monkeypatch.syspath_prepend(str(DOCS))
+    import episode_lengths
+
+    env = SimpleNamespace(unwrapped=SimpleNamespace(_healthy_z_range=(0.2, 1.0)))
+    q = np.zeros(15)
+    for z, side in [(1.04, "above"), (0.13, "below"), (0.6, "inside")]:
+        q[2] = z  # ant's free joint: x, y, z
+        assert f"torso z {z:.3f}: {side}" in episode_lengths.end_cause(env, "ant", q)
+    q[1] = 0.5  # hopper's torso height is its rootz, qpos[1]
+    assert ": below the healthy range" in episode_lengths.end_cause(
+        SimpleNamespace(unwrapped=SimpleNamespace(_healthy_z_range=(0.7, float("inf")))), "hopper", q)

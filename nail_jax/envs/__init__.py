@@ -112,7 +112,18 @@ def _with_shape_inferred_obs_size(env):
     return ShapeInferredObsSize(env)
 
 
-class WithoutTermination:
+class _Delegating:
+    """A wrapper whose attributes (observation_size, action_size, reset, step, ...) are `env`'s own unless it
+    defines them."""
+
+    def __init__(self, env):
+        self.env = env
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+
+class WithoutTermination(_Delegating):
     """`env` with its early termination removed: `done` is always 0, so an episode ends only at the time
     limit (a fixed horizon, as the `seals` versions of the MuJoCo tasks do for imitation). Rewards,
     observations and physics are `env`'s own.
@@ -121,12 +132,6 @@ class WithoutTermination:
     from the expert (log q/p~ < 0, AIRL's nu_bar, NAIL's r_lb) gains by ending its episodes at once; the
     variable horizon leaks that shortcut (on Brax ant, AIRL's episodes shrank to 4-10 steps).
     """
-
-    def __init__(self, env):
-        self.env = env
-
-    def __getattr__(self, name):  # observation_size, action_size, ...: those of `env`
-        return getattr(self.env, name)
 
     def reset(self, key: Array):
         """The wrapped env's reset, with `done` cleared."""
@@ -137,6 +142,22 @@ class WithoutTermination:
         """The wrapped env's step with `done` cleared: its termination is ignored."""
         nxt = self.env.step(state, action)
         return nxt.replace(done=jnp.zeros_like(nxt.done))
+
+
+class TerminationAsTruncation(_Delegating):
+    """`env` whose early terminations end the episode as its time limit does: the episode resets there, and
+    `rl.vec_env` stores the step as truncated, not terminated (this class's `termination_as_truncation`), so
+    that SAC bootstraps from the true s' instead of valuing what follows it at 0. Rewards, observations and
+    physics are `env`'s own.
+
+    Why: like `WithoutTermination` it takes away the shortcut of ending an episode to escape a negative
+    learned reward (an end is worth the critic's value of s', not 0), but the agent does not go on from a
+    state the task would have ended in. On Brax ant only the four feet collide with the floor, so an ant that
+    flips under `WithoutTermination` lies upside down with its torso below the floor until the time limit:
+    80% of the latest replay rows of an AIRL run at 507k env steps were such states (docs/online.md).
+    """
+
+    termination_as_truncation = True  # read by rl.vec_env; reset and step are env's own
 
 
 class EvalResult(NamedTuple):

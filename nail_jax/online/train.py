@@ -63,6 +63,10 @@ class OnlineConfig:
     # Train in `envs.WithoutTermination(env)`: episodes end only at `episode_length`, so a negative learned
     # reward cannot be escaped by ending the episode. Evaluation still runs `env` itself, termination and all.
     fixed_horizon: bool = False
+    # Train in `envs.TerminationAsTruncation(env)` instead: a terminated episode resets, its last step stored as
+    # truncated, so SAC bootstraps from s' (an end is worth the critic's value there, not 0) and the agent never
+    # goes on from a state the task ends in (on Brax ant, flipped with its torso below the floor, docs/online.md).
+    truncate_termination: bool = False
     # DAC's absorbing states instead (nail_jax.rl.absorbing): termination stays, every observation gains an
     # absorbing indicator, a terminal transition of the agent or the expert leads into the absorbing state s_a,
     # which loops onto itself, and the discriminator learns the reward of being absorbed like any other. The
@@ -208,10 +212,11 @@ def check_config(config: OnlineConfig) -> None:
         raise ConfigError(describe("prior_weight_init", f">= prior_weight_min = {config.prior_weight_min} (w starts "
                                    "inside its bound)", config.prior_weight_init,
                                    f"pass prior_weight_init={config.prior_weight_min} or lower prior_weight_min"))
-    if config.absorbing and config.fixed_horizon:
-        raise ConfigError(describe("absorbing", "False when fixed_horizon is set (two remedies for the same bias: "
-                                   "fixed_horizon removes termination, absorbing states price it)", True,
-                                   "choose one of absorbing and fixed_horizon"))
+    remedies = [n for n in ("fixed_horizon", "truncate_termination", "absorbing") if getattr(config, n)]
+    if len(remedies) > 1:  # three remedies for the same bias: remove termination, bootstrap through it, price it
+        raise ConfigError(describe(remedies[-1], f"False when {remedies[0]} is set (fixed_horizon removes "
+                                   "termination, truncate_termination bootstraps through it, absorbing states "
+                                   "price it)", True, f"choose one of {', '.join(remedies)}"))
 
 
 def expert_data(dataset: data_lib.Dataset, act_dim: int) -> ExpertData:
@@ -312,7 +317,8 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
 
     log_prior_fn = log_prior if model.policy_prior is not None else None
 
-    train_env = envs_lib.WithoutTermination(env) if config.fixed_horizon else env
+    train_env = (envs_lib.WithoutTermination(env) if config.fixed_horizon
+                 else envs_lib.TerminationAsTruncation(env) if config.truncate_termination else env)
     sac = sac_lib.make_sac(sac_cfg, train_env, reward_fn, log_prior_fn)
     disc_opt = optax.adam(config.disc_lr)
     project = model.project or (lambda p: p)

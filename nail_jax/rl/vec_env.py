@@ -3,7 +3,9 @@
 Brax's AutoResetWrapper overwrites `obs` with the reset observation when an episode ends, so the true
 s' of the last step is lost; and its `done` merges termination with the time limit. Here each step
 returns a `Transition` whose `next_obs` is the real next state, with `terminated` (the MDP ended: no
-bootstrap) apart from `truncated` (the time limit: bootstrap from next_obs).
+bootstrap) apart from `truncated` (the time limit: bootstrap from next_obs). An env whose
+`termination_as_truncation` attribute is True (`nail_jax.envs.TerminationAsTruncation`) has its terminations
+stored as truncations: the episode still ends and resets there, and s' is bootstrapped from.
 """
 from __future__ import annotations
 
@@ -42,6 +44,7 @@ class VecEnvState:
 
 def make_vec_env(env, num_envs: int, episode_length: int):
     """(reset(key) -> VecEnvState, step(vstate, actions [N, A]) -> (vstate, Transition)), both pure."""
+    as_truncation = bool(getattr(env, "termination_as_truncation", False))
 
     def reset(key: Array) -> VecEnvState:
         k_env, k_next = jax.random.split(key)
@@ -52,8 +55,9 @@ def make_vec_env(env, num_envs: int, episode_length: int):
     def step(vs: VecEnvState, actions: Array) -> tuple[VecEnvState, Transition]:
         nxt = jax.vmap(env.step)(vs.env_state, actions)
         t = vs.t + 1
-        terminated = nxt.done > 0
-        truncated = (t >= episode_length) & ~terminated
+        done = nxt.done > 0
+        terminated = jnp.zeros_like(done) if as_truncation else done
+        truncated = ((t >= episode_length) | done) & ~terminated
         end = terminated | truncated
         k_reset, k_next = jax.random.split(vs.key)
         fresh = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
