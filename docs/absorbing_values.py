@@ -19,6 +19,7 @@ import numpy as np
 
 from nail_jax import networks
 from nail_jax.online.reward_models import Samples
+from nail_jax.online.train import _samples  # training's view of transitions
 from nail_jax.rl import absorbing, replay
 from run_checkpoint import load
 
@@ -46,7 +47,7 @@ def main(run_dir: str, rows: int = 10_000) -> None:
     print(f"gamma {gamma}; self-loop (s_a, 0, s_a): reward {r[0]:.2f}, Q {q[0]:.1f} "
           f"(r / (1 - gamma) = {r[0] / (1 - gamma):.1f})")
     for name, x in (("agent", agent), ("expert", expert)):
-        r, q = reward_and_q(Samples(x.obs, x.action, x.next_obs, x.terminated))
+        r, q = reward_and_q(_samples(x))
         falls = np.asarray(absorbing.is_absorbing(x.next_obs))
         for part, m in (("into s_a", falls), ("the others", ~falls)):
             if m.any():

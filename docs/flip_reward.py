@@ -20,6 +20,7 @@ import numpy as np
 from halfcheetah_posture import EPISODES, make_rollouts, policy_file
 from nail_jax import envs
 from nail_jax.online.reward_models import Samples
+from nail_jax.online.train import _samples  # training's view of transitions
 from run_checkpoint import load
 
 
@@ -33,7 +34,7 @@ def learned_reward(run_dir: str, ckpt: str):
     terms = jax.jit(lambda b: (rm.reward(disc, b, pi_tilde), rm.log_prior(pi_tilde, b.obs, b.action)))
     d = program.data
     return (envs.make_env(run.experiment.env_name, run.args.backend), terms, run.env_step,
-            Samples(d.obs, d.action, d.next_obs, d.terminated))
+            _samples(d))
 
 
 def line(name: str, terms, b: Samples, upside: np.ndarray) -> str:

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nail_jax.online.reward_models import Samples
+from nail_jax.online.train import _sample, _samples  # training's view of transitions and its minibatch draw
 from nail_jax.rl import replay
 from run_checkpoint import load
 
@@ -65,10 +65,9 @@ def seed_terms(run, rows: int = 65536) -> list[dict]:
         b, mask = replay.recent(c.sac.buffer, rows)
         w = mask / jnp.maximum(mask.sum(), 1)
         reward = lambda samples: rm.reward(c.disc_params, samples, c.pi_tilde_params)
-        agent = Samples(b.obs, b.action, b.next_obs, b.terminated)
+        agent = _samples(b)
         r = reward(agent)
-        i = jax.random.randint(key, (rows,), 0, d.obs.shape[0])
-        r_exp = reward(Samples(d.obs[i], d.action[i], d.next_obs[i], d.terminated[i]))
+        r_exp = reward(_sample(d, key, rows))
 
         def gain(j):  # feature j of s and s' moved to the expert's mean
             s, s2 = b.obs.at[:, j].set(mean[j]), b.next_obs.at[:, j].set(mean[j])
