@@ -3,7 +3,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from experiments import common, online_common
+from experiments import common, online_common, resume
 from nail_jax import checkpoint
 
 
@@ -18,9 +18,9 @@ def load(run_dir: str, checkpoint_path: str | None = None, algorithm: str | None
     """The run in `run_dir` (an `experiments.nail|airl|gail` output folder; `algorithm`: the one its config.json
     names unless given) with its state read from `checkpoint_path` (default: the folder's checkpoint.msgpack, or a
     copy of it taken while the run went on)."""
-    algorithm = algorithm or common.read_run_config(run_dir)["algorithm"]
+    algorithm = algorithm or resume.read_run_config(run_dir)["algorithm"]
     parser = online_common.build_parser(algorithm, "")
-    args = parser.parse_args(common.resume_argv(run_dir, algorithm, parser))
+    args = parser.parse_args(resume.resume_argv(run_dir, algorithm, parser))
     exp = online_common.setup(algorithm, args)
     _, keys, data = common.seed_inputs(args, exp.program)
     carry, extra = checkpoint.load(checkpoint_path or f"{run_dir}/checkpoint.msgpack",

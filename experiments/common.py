@@ -12,7 +12,6 @@ import csv
 import dataclasses
 import functools
 import io
-import json
 import os
 import platform
 import shlex
@@ -26,10 +25,12 @@ import numpy as np
 
 import nail_jax as nj
 from experiments.argtypes import nonnegative_int, positive_int
+from experiments.resume import (check_length, check_same_config, load_resume_checkpoint, read_run_config,
+                               restore_metrics, resume_argv)
 from nail_jax import io as nio
 from nail_jax.errors import NailError
 from nail_jax.stats import mean_ci95, normalized_score
-from nail_jax.versions import describe_changes, library_versions, pin_command, version_changes
+from nail_jax.versions import library_versions, version_changes
 
 PAPER = {
     "onail": dict(iterations=100, eval_every=1),
@@ -93,7 +94,8 @@ def add_shared_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-processes", type=positive_int, default=None, help="number of processes, with --distributed")
     p.add_argument("--process-id", type=nonnegative_int, default=None, help="this process's index, with --distributed")
     p.add_argument("--resume", metavar="DIR", default=None,
-                   help="continue the run in DIR from its last checkpoint, with the flags it was started with")
+                   help="continue the run in DIR from its last checkpoint, with the flags it was started with; "
+                        "beside it, only --env-steps (online) or --iterations (offline), to change its length")
 
 
 def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
@@ -250,7 +252,7 @@ def run(algorithm: str, doc: str, argv=None, parser=None, setup=None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.resume:
-            argv = resume_argv(args.resume, algorithm, parser)
+            argv = resume_argv(args.resume, algorithm, parser, argv)
             args = parser.parse_args(argv)
             args.resume = True
         elif args.env is None:
@@ -259,77 +261,6 @@ def run(algorithm: str, doc: str, argv=None, parser=None, setup=None) -> int:
     except NailError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-
-
-def read_run_config(run_dir: str) -> dict:
-    """A started run's config.json (flags, train config, library versions)."""
-    path = os.path.join(run_dir, "config.json")
-    if not os.path.exists(path):
-        raise NailError(f"--resume: expected {path!r}, found no such file. Fix: pass the folder of a started run.")
-    with open(path) as f:
-        return json.load(f)
-
-
-def resume_argv(run_dir: str, algorithm: str, parser: argparse.ArgumentParser) -> list[str]:
-    """The flags a run was started with, read from its config.json, pointed at the same folder (`parser`: the
-    CLI's, which tells the folder's flag and its value apart from the others however the run spelled them)."""
-    cfg = read_run_config(run_dir)
-    if cfg.get("algorithm") != algorithm:
-        raise NailError(f"--resume: expected a {algorithm} run, found a {cfg.get('algorithm')!r} run in {run_dir!r}. "
-                        f"Fix: use python -m experiments.{cfg.get('algorithm')} --resume {run_dir}")
-    return without_options(cfg["argv"], parser, {"output_dir", "overwrite"}) + [f"--output-dir={run_dir}"]
-
-
-def without_options(argv: list[str], parser: argparse.ArgumentParser, dests: set[str]) -> list[str]:
-    """`argv` less the options of `parser` whose destinations are in `dests`, with their values, however they
-    were spelled: `--output-dir=D`, `--output-dir D`, or an abbreviation that argparse took (`--output D`)."""
-    options = parser._option_string_actions  # argparse has no public map from an option string to its action
-    out, skip_value = [], False
-    for token in argv:
-        if skip_value:
-            skip_value = False
-            continue
-        name = token.split("=", 1)[0]
-        action = options.get(name)
-        if action is None and name.startswith("--"):  # an abbreviation: argparse accepted it, so it is unique
-            matches = {id(a): a for s, a in options.items() if s.startswith(name)}  # (one action, several strings)
-            action = next(iter(matches.values())) if len(matches) == 1 else None
-        if action is not None and action.dest in dests:
-            skip_value = "=" not in token and action.nargs != 0  # `--output-dir D`: D goes too
-            continue
-        out.append(token)
-    return out
-
-
-def restore_metrics(metrics_cls, saved: dict):
-    """One evaluation point of a checkpoint's metric history as `metrics_cls`; a metric added to the library
-    after the checkpoint was written (say OnlineMetrics.prior_weight) is NaN there, so that the run resumes."""
-    values = {k: np.asarray(v) for k, v in saved.items()}
-    like = next(iter(values.values()))
-    return metrics_cls(**{f: values.get(f, np.full(like.shape, np.nan)) for f in metrics_cls._fields})
-
-
-def load_resume_checkpoint(load, path: str, carry_shape, recorded_versions: dict | None, warn: bool = True):
-    """`load(path, carry_shape)` -> (carry, extra) for a resume, told apart by the libraries the run started
-    with (config.json's "versions"): where a checkpoint does not fit and a library changed since, the error
-    names the change and the pins that restore it (MJX 4.2, say, adds arrays to the environment state that
-    4.1 wrote without); where it fits but a library changed, a warning (`warn`) says the rest may differ."""
-    changes = version_changes(recorded_versions)
-    try:
-        carry, extra = load(path, carry_shape)
-    except (NailError, ValueError):
-        if not changes:
-            raise
-        fix = pin_command(changes)
-        fix = fix + ", then resume again" if fix else "reinstall the versions above"
-        raise NailError(f"checkpoint: {path!r} does not fit this installation: the run was started with other "
-                        f"library versions ({describe_changes(changes)}), which change the layout of the training "
-                        f"state it holds. Fix: {fix}, or start the run afresh with --overwrite.") from None
-    if changes and warn:
-        print(f"warning: resuming on other library versions than the run started with "
-              f"({describe_changes(changes)}); the checkpoint fits, but the rest of the run may differ from an "
-              "uninterrupted one", file=sys.stderr)
-    return carry, extra
 
 
 class _StopFlag:
@@ -527,25 +458,32 @@ def drive(algorithm: str, args, argv, setup) -> int:
         "num_demos": [d.num_trajectories for d in members] if len(members) > 1 else ds.num_trajectories,
         "seed": args.seed, "backend": args.backend, "device": device, "num_devices": n_dev,
         "command": command, "argv": argv, "train_config": exp.train_config, "versions": library_versions()}
-    if not args.resume:
+    if not args.resume and is_main:
         nio.atomic_write_json(os.path.join(out, "config.json"), run_config)
     print(f"{algorithm} on {env_name}: " + ", ".join(f"{d.num_trajectories} demos ({len(d)} transitions)"
                                                      for d in members) +
           f"; {args.num_seeds} seeds{' each' if len(members) > 1 else ''}, device {device}" +
           (f" (seeds sharded over {n_dev} devices)" if n_dev > 1 else ""))
-    recorded_versions = read_run_config(out).get("versions") if args.resume else None
+    recorded = read_run_config(out) if args.resume else {}
+    recorded_versions = recorded.get("versions")
+    extended = bool(args.resume) and check_same_config(out, recorded["train_config"], exp.train_config)
     if version_changes(recorded_versions) and not orbax_ckpt:
         # Where a library changed since the run started, find out whether its checkpoint still fits from the
         # traced shapes alone, before minutes of compiling that an unfitting checkpoint would waste.
         load_resume_checkpoint(checkpoint.load, ckpt_path, carry_shape_of(program, keys, data), recorded_versions,
                                warn=False)
 
+    deferred = bool(getattr(program.config, "deferred_eval", False))
+    snap_dir = os.path.join(out, "eval_snapshots")
+    if args.resume and deferred and not os.path.isdir(snap_dir):
+        raise NailError(f"--resume: expected the evaluation snapshots of a --deferred-eval run in {snap_dir!r}, "
+                        "found none: the run finished and removed them, and its evaluations cannot go on without "
+                        "them. Fix: start a new run of the length you want (--overwrite, or another --output-dir).")
     compiled = compile_program(program, keys, data, mesh)
     init_c, chunk_c, carry_shape, compile_s = compiled.init, compiled.chunk, compiled.carry_shape, compiled.total_s
     print(f"compiled in {compile_s:.1f} s (tracing {compiled.lower_s:.1f} s, then init and chunk "
           f"{'at once' if compiled.concurrent else 'one after the other'})")
 
-    deferred = bool(getattr(program.config, "deferred_eval", False))
     snap_params = jax.jit(jax.vmap(program.policy_params))
     keep_policies = getattr(args, "keep_eval_policies", False)
 
@@ -558,7 +496,6 @@ def drive(algorithm: str, args, argv, setup) -> int:
         chunk_key = jax.jit(jax.vmap(lambda c: jax.random.key_data(program.chunk_eval_key(c))))
         # One file per evaluation point, written once: keeping them in the checkpoint would rewrite all of
         # them after every evaluation (quadratic: 14 GB of writes for a paper-sized O-NAIL run).
-        snap_dir = os.path.join(out, "eval_snapshots")
         snap_path = lambda i: os.path.join(snap_dir, f"{i:05d}.msgpack")
         snap_template = (jax.eval_shape(snap_params, carry_shape),
                          jax.ShapeDtypeStruct((keys.shape[0], 2), np.uint32))
@@ -574,9 +511,20 @@ def drive(algorithm: str, args, argv, setup) -> int:
         carry = sh.shard_seeds(carry, mesh)
         history = [restore_metrics(exp.metrics_cls, h) for h in extra["history"]]
         done, prior_wall = int(extra["chunks_done"]), float(extra["wall_time_s"])
+        if extended:  # the new length is recorded once it is known to hold what was trained
+            check_length(done, program.num_chunks, program.config.eval_every,
+                         getattr(program.config, "env_steps_per_iteration", None))
+            changes = recorded.get("length_changes", []) + [{
+                "at_evaluation": done, "iterations_before": recorded["train_config"]["iterations"],
+                "iterations_after": program.config.iterations, "command_before": recorded["command"]}]
+            if is_main:  # a plain --resume from here on goes on with the new length
+                nio.atomic_write_json(os.path.join(out, "config.json"), dict(
+                    recorded, command=command, argv=argv, train_config=exp.train_config, length_changes=changes))
         snapshots = [checkpoint.load(snap_path(i), snap_template)[0]
                      for i in range(done + 1)] if deferred else []
-        print(f"resuming from evaluation {done}/{program.num_chunks} in {out}")
+        print(f"resuming from evaluation {done}/{program.num_chunks} in {out}" +
+              (f" (extended from {recorded['train_config']['iterations'] // program.config.eval_every})"
+               if extended else ""))
     else:
         carry, m0 = init_c(keys, data)
         history, done, prior_wall = [sh.to_host(m0)], 0, 0.0

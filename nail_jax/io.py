@@ -49,6 +49,11 @@ def atomic_write_json(path: str, obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
 
 
+def json_value(obj: Any) -> Any:
+    """`obj` as `atomic_write_json` writes it and json.load reads it back (tuples as lists, numpy as numbers)."""
+    return json.loads(json.dumps(obj, default=_json_default))
+
+
 def _json_default(o):
     if isinstance(o, (np.floating, np.integer)):
         return o.item()

@@ -353,6 +353,8 @@ def test_deferred_eval_cli_fills_every_evaluation_and_survives_resume(tmp_path, 
     rows = [r.split(",") for r in (late / "metrics.csv").read_text().strip().splitlines()[1:]]
     assert len(rows) == 2 * 3 and np.all(np.isfinite([[float(x) for x in r[5:8]] for r in rows]))
     assert not (late / "eval_snapshots").exists()  # removed once their returns are written
+    assert run("onail", "", ["--resume", str(late), "--iterations=6"]) == 2  # so it cannot be extended
+    assert "found none: the run finished and removed them" in capsys.readouterr().err
 
     class StopAfterFirstChunk:  # as if SIGTERM arrived during the first chunk
         signum = 15

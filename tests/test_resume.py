@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from flax import serialization
 
-from experiments.common import load_resume_checkpoint, restore_metrics, run
+from experiments.common import run
+from experiments.resume import load_resume_checkpoint, restore_metrics
 from nail_jax import checkpoint
 from nail_jax.errors import NailError
 from nail_jax.versions import library_versions
@@ -63,7 +64,8 @@ def test_resume_points_the_run_at_its_folder_however_the_folder_was_spelled(tmp_
     """config.json keeps the flags as typed: `--output-dir D` (two tokens), `--output-dir=D`, or an
     abbreviation argparse took (`--output D`, `--overw`). A resume drops them and their value, and only them
     (`--seed 3` and a negative `--entropy-floor -6` stay), and points the run at the folder it resumes."""
-    from experiments.common import build_parser, resume_argv
+    from experiments.common import build_parser
+    from experiments.resume import resume_argv
 
     run_dir = str(tmp_path)
     rest = ["--env=pointmass", "--seed", "3", "--critic-steps=5"]
@@ -191,11 +193,12 @@ def test_resume_names_the_library_versions_that_changed(tmp_path, reference, cap
     assert "mujoco-mjx 0.0.1 ->" in err and "compiled in" not in out, (out, err)
 
 
-def test_interrupted_online_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch):
+def test_interrupted_online_run_resumes_and_extends_to_the_uninterrupted_result(tmp_path, monkeypatch, capsys):
     """An online run's checkpoint holds the replay buffer, the environments' states, the discriminator, pi~
-    and the keys: stopped by SIGTERM after its first evaluation and resumed, it must write the uninterrupted
-    run's curve and policy byte for byte. (The signal is sent from inside the run's first write of
-    metrics.csv, so the stop falls at the same evaluation every time.)"""
+    and the keys: a run of 800 env steps stopped by SIGTERM after its first evaluation and resumed with
+    `--env-steps=1200` must write the uninterrupted 1200-step run's curve and policy byte for byte (the length
+    sets only how many chunks run), and record the new length for a plain resume. (The signal is sent from
+    inside the run's first write of metrics.csv, so the stop falls at the same evaluation every time.)"""
     from experiments import common
     from experiments.online_common import main
 
@@ -213,11 +216,68 @@ def test_interrupted_online_run_resumes_to_the_uninterrupted_result(tmp_path, mo
             os.kill(os.getpid(), signal.SIGTERM)
 
     monkeypatch.setattr(common.nio, "atomic_write_text", write_then_signal)
-    assert main("nail", "", [f"--output-dir={out}"] + args) == 130
+    short = [a.replace("--env-steps=1200", "--env-steps=800") for a in args]
+    assert main("nail", "", [f"--output-dir={out}"] + short) == 130
     monkeypatch.undo()
     assert _chunks_done(out / "checkpoint.msgpack") == 1 and not (out / "summary.json").exists()
-    assert main("nail", "", ["--resume", str(out)]) == 0
+    capsys.readouterr()
+    assert main("nail", "", ["--resume", str(out), "--env-steps", "1200"]) == 0
+    assert "resuming from evaluation 1/3" in capsys.readouterr().out
     _same_results(ref, out)
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["train_config"]["iterations"] == 12 and "--env-steps 1200" in cfg["command"]
+    assert [(c["at_evaluation"], c["iterations_before"], c["iterations_after"]) for c in cfg["length_changes"]] == \
+        [(1, 8, 12)] and "--env-steps=800" in cfg["length_changes"][0]["command_before"]
+    assert main("nail", "", ["--resume", str(out), "--env-steps=400"]) == 2  # shorter than what was trained
+    assert "expected --env-steps of at least 1200, the length of the 3 evaluation intervals this run has " \
+           "trained, found a length of 400. Fix: pass --env-steps=1200 or more" in capsys.readouterr().err
+
+
+def test_a_resume_takes_only_a_new_length_and_pins_the_evaluation_cadence(tmp_path, reference, capsys):
+    """Beside --resume, only the length (online --env-steps, offline --iterations) and the per-process
+    --distributed flags are taken; any other flag is refused by name, since the checkpoint holds a state of
+    the recorded flags. A new length keeps the run's own --eval-every, whose online default would follow it.
+    A recorded configuration that the recorded flags no longer give (a default changed since) is refused
+    before compiling."""
+    import nail_jax as nj
+    from experiments import online_common
+    from experiments.resume import resume_argv
+
+    argv = ["--env=pointmass", "--env-steps=800", "--num-envs=4", "--rollout-length=25", "--output-dir=old"]
+    (tmp_path / "config.json").write_text(json.dumps({"algorithm": "nail", "argv": argv,
+                                                      "train_config": {"eval_every": 2}}))
+    parser = online_common.build_parser("nail", "")
+    run_dir = str(tmp_path)
+    longer = resume_argv(run_dir, "nail", parser, ["--resume", run_dir, "--env-st", "1600", "--process-id=1"])
+    assert longer == argv[:1] + argv[2:4] + ["--eval-every=2", "--env-st", "1600", "--process-id=1",
+                                             f"--output-dir={run_dir}"]
+    args = parser.parse_args(longer)
+    config = online_common.make_config("nail", args, "pointmass", nj.load_demos("pointmass"), 2)
+    assert (config.iterations, config.eval_every) == (16, 2)  # unpinned, 1600 steps would evaluate every 1
+    assert resume_argv(run_dir, "nail", parser, ["--resume", run_dir]) == argv[:4] + [f"--output-dir={run_dir}"]
+    with pytest.raises(NailError, match=r"expected no flags but the run's length \(--env-steps\) beside --resume, "
+                                        r"found --seed 3 --hidden 8 8: .* Fix: drop them"):
+        resume_argv(run_dir, "nail", parser, ["--seed", "3", "--resume", run_dir, "--hidden", "8", "8"])
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference, run_dir)
+    cfg = json.loads((run_dir / "config.json").read_text())
+    cfg["train_config"]["algo"]["critic_lr"] *= 2
+    (run_dir / "config.json").write_text(json.dumps(cfg))
+    capsys.readouterr()
+    assert run("onail", "", ["--resume", str(run_dir), "--iterations=13"]) == 2
+    out, err = capsys.readouterr()
+    assert "now give another configuration than the run started with (algo.critic_lr: " in err, err
+    assert "compiled in" not in out
+    # A finished run extended by one evaluation keeps its curve and adds the point.
+    cfg["train_config"]["algo"]["critic_lr"] /= 2
+    (run_dir / "config.json").write_text(json.dumps(cfg))
+    assert run("onail", "", ["--resume", str(run_dir), "--iterations=13"]) == 0
+    assert "resuming from evaluation 12/13" in capsys.readouterr().out
+    before, after = ((d / "metrics.csv").read_text().splitlines() for d in (reference, run_dir))
+    assert len(after) == len(before) + 2 and set(before) < set(after)  # 2 seeds
+    assert json.loads((run_dir / "summary.json").read_text())["gradient_steps"] == \
+        json.loads((reference / "summary.json").read_text())["gradient_steps"] + 650
 
 
 def test_a_checkpoint_written_before_a_metric_was_added_restores_it_as_nan():
