@@ -466,7 +466,7 @@ def drive(algorithm: str, args, argv, setup) -> int:
           (f" (seeds sharded over {n_dev} devices)" if n_dev > 1 else ""))
     recorded = read_run_config(out) if args.resume else {}
     recorded_versions = recorded.get("versions")
-    extended = bool(args.resume) and check_same_config(out, recorded["train_config"], exp.train_config)
+    extended = bool(args.resume) and check_same_config(out, recorded.get("train_config", {}), exp.train_config)
     if version_changes(recorded_versions) and not orbax_ckpt:
         # Where a library changed since the run started, find out whether its checkpoint still fits from the
         # traced shapes alone, before minutes of compiling that an unfitting checkpoint would waste.
@@ -475,7 +475,8 @@ def drive(algorithm: str, args, argv, setup) -> int:
 
     deferred = bool(getattr(program.config, "deferred_eval", False))
     snap_dir = os.path.join(out, "eval_snapshots")
-    if args.resume and deferred and not os.path.isdir(snap_dir):
+    finished = os.path.exists(os.path.join(out, "summary.json"))
+    if args.resume and deferred and finished and not os.path.isdir(snap_dir):
         raise NailError(f"--resume: expected the evaluation snapshots of a --deferred-eval run in {snap_dir!r}, "
                         "found none: the run finished and removed them, and its evaluations cannot go on without "
                         "them. Fix: start a new run of the length you want (--overwrite, or another --output-dir).")
@@ -516,15 +517,15 @@ def drive(algorithm: str, args, argv, setup) -> int:
                          getattr(program.config, "env_steps_per_iteration", None))
             changes = recorded.get("length_changes", []) + [{
                 "at_evaluation": done, "iterations_before": recorded["train_config"]["iterations"],
-                "iterations_after": program.config.iterations, "command_before": recorded["command"]}]
+                "iterations_after": program.config.iterations, "command_before": recorded.get("command")}]
             if is_main:  # a plain --resume from here on goes on with the new length
                 nio.atomic_write_json(os.path.join(out, "config.json"), dict(
                     recorded, command=command, argv=argv, train_config=exp.train_config, length_changes=changes))
         snapshots = [checkpoint.load(snap_path(i), snap_template)[0]
                      for i in range(done + 1)] if deferred else []
         print(f"resuming from evaluation {done}/{program.num_chunks} in {out}" +
-              (f" (extended from {recorded['train_config']['iterations'] // program.config.eval_every})"
-               if extended else ""))
+              (f" (its length changed from {recorded['train_config']['iterations'] // program.config.eval_every}"
+               " evaluations)" if extended else ""))
     else:
         carry, m0 = init_c(keys, data)
         history, done, prior_wall = [sh.to_host(m0)], 0, 0.0
