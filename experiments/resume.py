@@ -65,11 +65,6 @@ def option_groups(argv: list[str], parser: argparse.ArgumentParser) -> list[tupl
     return groups
 
 
-def without_options(argv: list[str], parser: argparse.ArgumentParser, dests: set[str]) -> list[str]:
-    """`argv` less the options of `parser` whose destinations are in `dests`, with their values."""
-    return [t for dest, tokens in option_groups(argv, parser) if dest not in dests for t in tokens]
-
-
 def resume_argv(run_dir: str, algorithm: str, parser: argparse.ArgumentParser,
                 given: list[str] = ()) -> list[str]:
     """The flags a run was started with, read from its config.json, pointed at the same folder (`parser`: the
@@ -90,8 +85,9 @@ def resume_argv(run_dir: str, algorithm: str, parser: argparse.ArgumentParser,
                         f"{' '.join(other)}: a resume goes on with the flags {run_dir}/config.json recorded. Fix: "
                         f"drop {'it' if len(other) == 1 else 'them'}, or start a new run in another --output-dir.")
     replaced = {d for d, _ in own}
-    argv = without_options(cfg["argv"], parser, {"output_dir", "overwrite"} | replaced)
-    if replaced & set(length) and not any(d == "eval_every" for d, _ in option_groups(argv, parser)):
+    kept = [(d, t) for d, t in option_groups(cfg["argv"], parser) if d not in {"output_dir", "overwrite"} | replaced]
+    argv = [t for _, tokens in kept for t in tokens]
+    if replaced & set(length) and all(d != "eval_every" for d, _ in kept):
         argv.append(f"--eval-every={cfg['train_config']['eval_every']}")
     return argv + [t for _, tokens in own for t in tokens] + [f"--output-dir={run_dir}"]
 
