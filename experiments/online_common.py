@@ -55,6 +55,9 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
                    help="target critics' averaging rate in (0, 1] (smaller: the soft Q targets move more slowly)")
     p.add_argument("--gradient-penalty", type=float, default=_ONLINE.gradient_penalty_weight,
                    help="discriminator gradient-penalty weight")
+    p.add_argument("--logit-penalty", type=float, default=_ONLINE.logit_penalty_weight,
+                   help="weight of a drift penalty (E[l^2] over expert and agent) on the discriminator's logits, "
+                        "which bounds their scale once the classes separate (0: off)")
     p.add_argument("--observation", choices=sorted(online.observations.BUILTIN), default="state_action",
                    help="what the discriminator sees: (s,a), s, or (s,s')")
     choices = online.reward_models.ESTIMATORS[algorithm]
@@ -142,7 +145,8 @@ def make_config(algorithm: str, args, env_name: str, ds, act_dim: int) -> online
         disc_steps=args.disc_steps, disc_window=args.disc_window,
         kl_weight=getattr(args, "kl_weight", _ONLINE.kl_weight),
         disc_batch_size=args.batch_size, disc_lr=args.disc_lr, disc_hidden=tuple(args.hidden),
-        gradient_penalty_weight=args.gradient_penalty, prior_feature_floor=getattr(args, "prior_feature_floor", None),
+        gradient_penalty_weight=args.gradient_penalty, logit_penalty_weight=args.logit_penalty,
+        prior_feature_floor=getattr(args, "prior_feature_floor", None),
         prior_weight_init=getattr(args, "prior_weight_init", _ONLINE.prior_weight_init),
         prior_weight_min=getattr(args, "prior_weight_min", None),
         policy_steps=args.policy_steps,

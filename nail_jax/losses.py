@@ -277,6 +277,20 @@ def gradient_penalty(
     return jnp.mean((norms - target) ** 2)
 
 
+def logit_penalty(logits_expert: Array, logits_agent: Array) -> Array:
+    """Drift penalty (E_q[l^2] + E_p[l^2]) / 2 on a discriminator's logits (Karras et al. 2018's
+    epsilon E[D(x)^2], there on the real samples).
+
+    Where expert and agent samples separate, BCE's gradient on a sample of logit l decays as exp(-|l|), so nothing
+    holds the logits' scale, and with it the scale of a reward read from them (AIRL's nu_bar, SAC's inverse
+    temperature at alpha = 1), once the classifier is confident. With weight lam the penalty bounds |l| near the
+    root of exp(-|l|) = lam |l| (about 9 at lam = 1e-5) and changes logits that are far below it by little.
+    Args [B_e], [B_a]. Returns scalar (unweighted).
+    """
+    chex.assert_rank([logits_expert, logits_agent], 1)
+    return 0.5 * (jnp.mean(jnp.square(logits_expert)) + jnp.mean(jnp.square(logits_agent)))
+
+
 def orthogonal_regularizer(params, weight_filter: Callable[[tuple, Array], bool] | None = None) -> Array:
     """ValueDice's orthogonal regulariser sum_W ||W^T W (1 - I)||^2 over the 2-D kernels of `params`
     (Brock et al. 2017, as used by Kostrikov et al. 2020). Returns a scalar."""

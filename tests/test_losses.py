@@ -90,6 +90,11 @@ def test_gradient_penalty_of_linear_function():
     np.testing.assert_allclose(gp, 16.0, rtol=1e-5)
 
 
+def test_logit_penalty_hand_computed():
+    # (mean(1, 4) + mean(9)) / 2 = (2.5 + 9) / 2
+    np.testing.assert_allclose(losses.logit_penalty(jnp.array([1.0, -2.0]), jnp.array([3.0])), 5.75, rtol=1e-6)
+
+
 def test_orthogonal_regularizer_hand_computed():
     params = {"dense": {"kernel": jnp.array([[1.0, 1.0], [0.0, 1.0]]), "bias": jnp.ones(2)}}
     # W^T W = [[1, 1], [1, 2]], off-diagonal squares sum to 2

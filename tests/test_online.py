@@ -76,6 +76,30 @@ def test_ratio_estimators_reach_the_log_density_ratio(estimator):
     np.testing.assert_allclose(r, want, atol=0.4)
 
 
+def test_logit_penalty_adds_its_term_and_bounds_a_separating_classifiers_logits():
+    """Expert at o = -2, agent at o = +2: BCE alone drives the logits up without bound; the drift penalty adds
+    lam (E_q[l^2] + E_p[l^2]) / 2 to the loss and holds |l| near the root of sigmoid(-|l|) = lam |l| (2.65 at
+    lam = 0.025)."""
+    n = 256
+    e, a, z = jnp.full((n, 1), -2.0), jnp.full((n, 1), 2.0), jnp.zeros((n, 1))
+    expert, agent = Samples(e, z, e, jnp.zeros(n, bool)), Samples(a, z, a, jnp.zeros(n, bool))
+    obs_model = Observation(lambda s, act, s2: s, False, "state")
+    make = lambda lam: make_reward_model("nail", "bce", obs_model, None, jnp.zeros(1), jnp.ones(1), 1, 1,
+                                         hidden=(32, 32), logit_penalty_weight=lam)
+    plain, penalised = make(0.0), make(0.025)
+    params = plain.init(jax.random.key(0))
+    le, la = plain.reward(params, expert, None), plain.reward(params, agent, None)
+    key = jax.random.key(1)
+    np.testing.assert_allclose(penalised.loss(params, expert, agent, None, key)[0],
+                               plain.loss(params, expert, agent, None, key)[0]
+                               + 0.025 * 0.5 * (jnp.mean(le ** 2) + jnp.mean(la ** 2)), rtol=1e-6)
+    both = Samples(jnp.array([[-2.0], [2.0]]), jnp.zeros((2, 1)), jnp.array([[-2.0], [2.0]]), jnp.zeros(2, bool))
+    logits = lambda model: np.asarray(model.reward(_fit(model, expert, agent), both, None))  # [expert's, agent's]
+    free, held = logits(plain), logits(penalised)
+    assert free[0] > 8.0 and free[1] < -8.0, free  # the expert's logit up, the agent's down, and still moving
+    assert 1.5 < held[0] < 4.0 and -4.0 < held[1] < -1.5, held
+
+
 def _assert_learns(m, demos):
     expert, random_ = demos.metadata["expert_return_mean"], demos.metadata["random_return"]
     score = nj.stats.normalized_score(np.asarray(m.stochastic_return), expert, random_)  # [seeds, evals]
@@ -154,8 +178,9 @@ def test_deferred_evaluation_gives_the_in_loop_returns(pointmass):
 @pytest.mark.parametrize("kw", [
     dict(algorithm="nail", estimator="kliep", observation="state_transition", gradient_penalty_weight=1.0,
          entropy_floor=-1.0),
-    dict(algorithm="gail", estimator="kliep", observation="state"),
-], ids=["nail-kliep-transition-gp-floor", "gail-rkl-state-no-actions"])  # (AIRL disentangled: the deferred-eval test)
+    dict(algorithm="gail", estimator="kliep", observation="state", logit_penalty_weight=1e-3),
+], ids=["nail-kliep-transition-gp-floor",
+        "gail-rkl-state-no-actions-logit-penalty"])  # (AIRL disentangled: the deferred-eval test)
 def test_online_variants_run_and_stay_finite(kw, pointmass):
     env, demos = pointmass
     if kw.get("observation") == "state":
@@ -324,6 +349,7 @@ def test_bc_warm_start_starts_near_the_expert(pointmass):
     ("sac.gamma", 1.5, r"gamma: expected a discount in \[0, 1\)"),
     ("sac.tau", 0.0, r"tau: expected a target-network step size in \(0, 1\]"),
     ("gradient_penalty_weight", -1.0, "gradient_penalty_weight: expected a non-negative weight"),
+    ("logit_penalty_weight", float("nan"), "logit_penalty_weight: expected a non-negative weight, found nan"),
     ("warmup_steps", -1, "warmup_steps: expected an integer >= 0"),
     ("disc_hidden", (64, 0), "disc_hidden: expected a tuple of positive layer widths"),
     ("eval_every", 7, "eval_every: expected a divisor of iterations=40"),
@@ -468,8 +494,9 @@ def test_online_cli_passes_sac_flags_keeps_library_defaults_and_refuses_a_bad_ta
     config, lib = _cli_config("airl"), nj.online.OnlineConfig()
     for field in ("tau", "actor_lr", "critic_lr", "batch_size", "buffer_size"):
         assert getattr(config.sac, field) == getattr(lib.sac, field), field
-    assert (config.disc_lr, config.gradient_penalty_weight, config.disc_window) == (
-        lib.disc_lr, lib.gradient_penalty_weight, lib.disc_window)
+    assert (config.disc_lr, config.gradient_penalty_weight, config.logit_penalty_weight, config.disc_window) == (
+        lib.disc_lr, lib.gradient_penalty_weight, lib.logit_penalty_weight, lib.disc_window)
+    assert _cli_config("airl", "--logit-penalty=1e-5").logit_penalty_weight == 1e-5
     assert _cli_config("nail", "--disc-window=4").disc_window == 4
     assert _cli_config("nail").kl_weight == lib.kl_weight and _cli_config("nail", "--kl-weight=3").kl_weight == 3.0
     with pytest.raises(nj.ConfigError, match="tau: expected a target-network step size"):

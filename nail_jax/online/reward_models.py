@@ -99,14 +99,15 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
                       gamma: float = 0.99, disentangled: bool = False,
                       gradient_penalty_weight: float = 0.0, absorbing: bool = False,
                       prior_feature_floor: float | None = None, prior_weight_init: float = 0.0,
-                      prior_weight_min: float | None = None) -> RewardModel:
+                      prior_weight_min: float | None = None, logit_penalty_weight: float = 0.0) -> RewardModel:
     """The reward model of `algorithm` (see the module table). The discriminator sees states standardised
     with the expert statistics (obs_mean, obs_std [S]); pi~ sees raw states, as the policy does. With
     `absorbing`, states carry DAC's indicator (nail_jax.rl.absorbing) and log pi~ is 0 at the absorbing
     state, whose one action is chosen with probability 1 (in AIRL's logits and NAIL's r_lb alike). The bce-prior
     estimator's feature is log pi~ floored at `prior_feature_floor` nats (None: not floored), its weight w starts at
     `prior_weight_init` (0: plain BCE; 1: AIRL's logits nu - log pi~) and is kept at or above `prior_weight_min`
-    (None: unbounded) by `project`."""
+    (None: unbounded) by `project`. `logit_penalty_weight` adds `losses.logit_penalty` of the logits the estimator's
+    objective sees (AIRL's nu_bar - log pi~, KLIEP's nu) to its loss."""
     check(algorithm, estimator, disentangled)
     norm = lambda s: (s - obs_mean) / obs_std
 
@@ -187,6 +188,8 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
             obj = losses.bce_discriminator_loss(le, la)
             acc = 0.5 * (jnp.mean(le > 0) + jnp.mean(la < 0))
         total = obj + penalty(params, expert, agent, key)
+        if logit_penalty_weight > 0.0:
+            total = total + logit_penalty_weight * losses.logit_penalty(le, la)
         return total, {"objective": obj, "accuracy": acc}
 
     if prior_feature:

@@ -97,6 +97,11 @@ class OnlineConfig:
     disc_lr: float = 3e-4
     disc_hidden: tuple = (256, 256)
     gradient_penalty_weight: float = 0.0
+    # The weight of a drift penalty on the discriminator's logits (`losses.logit_penalty`; 0: off). Once expert and
+    # agent separate (accuracy 1 on Brax ant), BCE no longer holds the logits' scale, which is AIRL's reward scale and
+    # so the inverse temperature of its policy step: on ant it grew until SAC's critic broke on three of six seeds,
+    # while a gradient penalty of 1 or 10 flattened the reward below the entropy's weight (docs/online.md).
+    logit_penalty_weight: float = 0.0
     # The bce-prior estimator's feature log pi~(a|s), floored at this many nats (None: not floored). A narrow pi~
     # gives the expert's actions log pi~ of -46 to -2e5: gradients on w so heavy-tailed that Adam moves it by a
     # few percent of its learning rate per step (docs/online.md). Any function of (s, a) may be moved between the
@@ -293,7 +298,7 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
     model = make_reward_model(config.algorithm, config.estimator, obs_model, policy, d.obs_mean, d.obs_std,
                               obs_dim, act_dim, config.disc_hidden, config.sac.gamma, config.disentangled,
                               config.gradient_penalty_weight, config.absorbing, config.prior_feature_floor,
-                              config.prior_weight_init, config.prior_weight_min)
+                              config.prior_weight_init, config.prior_weight_min, config.logit_penalty_weight)
     # NAIL and AIRL solve the entropy-regularised problem E[r - log pi] exactly (alpha = 1); GAIL tunes alpha.
     # NAIL's alpha weighs log pi - log pi~, i.e. KL(pi || pi~), so kl_weight is its alpha.
     alpha = config.sac.fixed_alpha if model.entropy_alpha is None else model.entropy_alpha
