@@ -13,6 +13,9 @@ with the frozen discriminator and pi~; AIRL's nu_bar, NAIL's r_adv, GAIL's adver
 - for each observation feature j, the agent's mean of it in expert standard deviations from the expert's mean, and
   the mean change of r when feature j of s and of s' is set to the expert's mean on every row, all else kept: what
   the reward would pay the agent for matching the expert in that one feature. The ten largest are printed.
+- log pi~(a|s), the snapshot policy's log-density, at the agent's and at the expert's actions: AIRL's logits are
+  nu_bar - log pi~, so where pi~ is narrow the expert's actions are improbable under it and -log pi~ alone can
+  separate the classes, leaving nu_bar (the reward) free to rank them either way.
 - on ant, where the agent's rows stand: the share with the torso's height below the task's healthy range (0.2,
   a state the task ends in), below the floor (z < 0: only the feet collide with it, so a flipped ant's torso sinks
   through), and upside down (the torso's up axis pointing down).
@@ -26,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nail_jax import distributions
 from nail_jax.online.train import _sample, _samples  # training's view of transitions and its minibatch draw
 from nail_jax.rl import replay
 from run_checkpoint import load
@@ -58,16 +62,20 @@ def seed_terms(run, rows: int = 65536) -> list[dict]:
     program = run.experiment.program
     if program.config.absorbing:  # rows into s_a carry the indicator feature, which the expert's means do not
         raise SystemExit("an --absorbing run; this reads runs without absorbing states")
-    rm, d = program.reward_model, program.data
+    rm, d, policy = program.reward_model, program.data, program.algorithm.policy
     mean, std = d.obs_mean, d.obs_std
+
+    def log_pi_tilde(c, samples):
+        return distributions.log_prob_from_pre_tanh(distributions.pre_tanh(samples.action),
+                                                    *policy.apply(c.pi_tilde_params, samples.obs))
 
     def one_seed(c, key):
         b, mask = replay.recent(c.sac.buffer, rows)
         w = mask / jnp.maximum(mask.sum(), 1)
         reward = lambda samples: rm.reward(c.disc_params, samples, c.pi_tilde_params)
-        agent = _samples(b)
+        agent, expert = _samples(b), _sample(d, key, rows)
         r = reward(agent)
-        r_exp = reward(_sample(d, key, rows))
+        r_exp = reward(expert)
 
         def gain(j):  # feature j of s and s' moved to the expert's mean
             s, s2 = b.obs.at[:, j].set(mean[j]), b.next_obs.at[:, j].set(mean[j])
@@ -75,14 +83,16 @@ def seed_terms(run, rows: int = 65536) -> list[dict]:
 
         z = (jnp.sum(w[:, None] * b.obs, 0) - mean) / std
         return dict(r_agent=r, mask=mask, r_expert=r_exp, true_reward=b.reward, obs=b.obs, z_agent=z,
-                    gain=jax.lax.map(gain, jnp.arange(mean.shape[0])))
+                    gain=jax.lax.map(gain, jnp.arange(mean.shape[0])), lp_agent=log_pi_tilde(c, agent),
+                    lp_expert=log_pi_tilde(c, expert))
 
     report = jax.jit(one_seed)
     out = []
     for i in range(run.carry.key.shape[0]):
         t = {k: np.asarray(v) for k, v in report(jax.tree.map(lambda x: x[i], run.carry), jax.random.key(i)).items()}
         m = t.pop("mask")
-        t["r_agent"], t["true_reward"], t["obs"] = t["r_agent"][m], t["true_reward"][m], t["obs"][m]
+        for k in ("r_agent", "true_reward", "obs", "lp_agent"):
+            t[k] = t[k][m]
         out.append(t)
     return out
 
@@ -102,6 +112,8 @@ def main(argv: list[str]) -> None:
         print(f"seed {i}: r on the agent's rows {t['r_agent'].mean():.2f} (spread {t['r_agent'].std():.2f}), on the "
               f"expert's {t['r_expert'].mean():.2f}; correlation with the true reward on the agent's rows {corr:.3f} "
               f"(true reward mean {t['true_reward'].mean():.2f})")
+        print(f"    log pi~(a|s): median {np.median(t['lp_agent']):.2f} at the agent's actions, "
+              f"{np.median(t['lp_expert']):.2f} at the expert's (1% quantile {np.quantile(t['lp_expert'], 0.01):.1f})")
         if names is ANT_FEATURES:
             print(f"    the agent's rows: {ant_posture(t['obs'])}")
         for j in np.argsort(-t["gain"])[:10]:

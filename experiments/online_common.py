@@ -79,6 +79,10 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
                             "w is the policy step's entropy temperature, which a falling w lowers")
     if algorithm == "airl":
         p.add_argument("--disentangled", action="store_true", help="nu_bar = f(s) + gamma h(s') - h(s)")
+        p.add_argument("--entropy-weight", type=_entropy_weight, default=_ONLINE.entropy_weight,
+                       help="the temperature alpha on -log pi in the policy step: a positive number (1: AIRL's "
+                            "entropy-regularised problem; less: a sharper policy than the expert's at the fixed "
+                            "point) or 'auto' (tuned toward minus the action dimension, as GAIL's; see docs/online.md)")
     p.add_argument("--fixed-horizon", action="store_true",
                    help="train in environments without early termination (episodes end only at the time limit), "
                         "so that a negative learned reward cannot be escaped by falling; evaluation keeps it")
@@ -119,6 +123,18 @@ def _entropy_floor(text: str) -> float | str | None:
         raise argparse.ArgumentTypeError(f"expected a number of nats, 'auto' or 'none', got {text!r}") from None
 
 
+def _entropy_weight(text: str) -> float | None:
+    if text == "auto":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number or 'auto', got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number or 'auto', got {text!r}")
+    return value
+
+
 def make_config(algorithm: str, args, env_name: str, ds, act_dim: int) -> online.OnlineConfig:
     """The `OnlineConfig` of an online CLI run: iterations from --env-steps / (--num-envs x
     --rollout-length), evaluation every --eval-every iterations (default: 20 points).
@@ -144,6 +160,7 @@ def make_config(algorithm: str, args, env_name: str, ds, act_dim: int) -> online
         entropy_floor_multiplier=getattr(args, "floor_multiplier", _ONLINE.entropy_floor_multiplier),
         disc_steps=args.disc_steps, disc_window=args.disc_window,
         kl_weight=getattr(args, "kl_weight", _ONLINE.kl_weight),
+        entropy_weight=getattr(args, "entropy_weight", _ONLINE.entropy_weight),
         disc_batch_size=args.batch_size, disc_lr=args.disc_lr, disc_hidden=tuple(args.hidden),
         gradient_penalty_weight=args.gradient_penalty, logit_penalty_weight=args.logit_penalty,
         prior_feature_floor=getattr(args, "prior_feature_floor", None),

@@ -29,6 +29,8 @@ COUNTS = frozenset({
 RANGES = {
     "init_alpha": (0.0, False, math.inf, "a positive temperature (it is learned as log alpha)", "init_alpha=1.0"),
     "fixed_alpha": (0.0, True, math.inf, "None or a non-negative temperature", "fixed_alpha=1.0"),
+    "entropy_weight": (0.0, False, math.inf, "None (tuned) or a positive temperature on -log pi",
+                       "entropy_weight=1.0"),
     "clip_eps": (0.0, False, math.inf, "a positive clipping range", "clip_eps=0.3"),
     "max_grad_norm": (0.0, False, math.inf, "a positive gradient norm", "max_grad_norm=1.0"),
     "min_obs_std": (0.0, False, math.inf, "a positive standard deviation", "min_obs_std=1e-3"),
@@ -92,7 +94,7 @@ def check(config, may_be_zero: tuple[str, ...] = ()) -> None:
                 raise ConfigError(describe(name, "a tuple of positive layer widths", v, "pass e.g. (256, 256)"))
         elif name in RANGES:
             low, low_ok, high, what, example = RANGES[name]
-            if not (v is None and name == "fixed_alpha") and not (
+            if not (v is None and name in ("fixed_alpha", "entropy_weight")) and not (
                     _is_real(v) and (v >= low if low_ok else v > low) and v <= high):
                 raise ConfigError(describe(name, what, v, f"pass e.g. {example}"))
         elif name.endswith("_weight") or name.endswith("_cost") or name == "weight_decay":

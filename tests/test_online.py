@@ -206,6 +206,25 @@ def test_kl_weight_weighs_nails_prior_term_and_transfer_keeps_the_frozen_rewards
             online.make_train(tiny_config(algorithm, kl_weight=2.0), env, demos)
 
 
+def test_airl_entropy_weight_fixes_or_tunes_its_alpha_in_training_and_transfer(pointmass):
+    """entropy_weight is AIRL's alpha on -log pi: None tunes it (SAC moves it off its initial 1 after a step), a number
+    fixes it, in reward transfer too (the same RL step); NAIL and GAIL refuse it, and a tuned alpha refuses an
+    entropy floor on top."""
+    env, demos = pointmass
+    cfg = tiny_config("airl", iterations=1, eval_every=1, policy_steps=2, disc_steps=1, entropy_weight=None)
+    carry, m = jax.jit(online.make_train(cfg, env, demos))(jax.random.key(0))
+    assert np.isfinite(float(m.alpha[-1])) and float(m.alpha[-1]) != 1.0
+    frozen = (carry.disc_params, carry.pi_tilde_params)
+    fixed = dataclasses.replace(cfg, entropy_weight=0.25)
+    _, mt = jax.jit(online.make_transfer(fixed, env, demos))(jax.random.key(1), frozen)
+    assert float(mt.alpha[-1]) == 0.25
+    for algorithm in ("nail", "gail"):
+        with pytest.raises(nj.ConfigError, match=f"entropy_weight: expected 1 unless algorithm='airl'.*{algorithm}"):
+            online.make_train(tiny_config(algorithm, entropy_weight=0.5), env, demos)
+    with pytest.raises(nj.ConfigError, match="entropy_floor: expected None when entropy_weight is None"):
+        online.make_train(dataclasses.replace(cfg, entropy_floor=-2.0), env, demos)
+
+
 def test_bce_prior_estimator_is_plain_nail_at_w_0_and_airl_at_w_1(pointmass):
     """NAIL's bce-prior logits nu(o) - w log pi~(a|s): at w = 0 its loss and policy step are plain NAIL's with
     the BCE estimator D = nu, at w = 1 AIRL's (Corollary AIRLisNAIL: the prior's (1 - w) log pi~ vanishes);
@@ -360,6 +379,7 @@ def test_bc_warm_start_starts_near_the_expert(pointmass):
     ("sac.reward_scale", float("-inf"), "reward_scale: expected a finite number, found -inf"),
     ("sac.fixed_alpha", -1.0, "fixed_alpha: expected None or a non-negative temperature"),
     ("kl_weight", 0.5, "kl_weight: expected a weight >= 1 on KL"),
+    ("entropy_weight", 0.0, r"entropy_weight: expected None \(tuned\) or a positive temperature"),
 ])
 def test_online_config_errors_name_the_field_before_tracing(pointmass, field, value, pattern):
     """Every OnlineConfig field and its SACConfig's are range-checked by name (nail_jax.hyperparameters),
@@ -499,5 +519,10 @@ def test_online_cli_passes_sac_flags_keeps_library_defaults_and_refuses_a_bad_ta
     assert _cli_config("airl", "--logit-penalty=1e-5").logit_penalty_weight == 1e-5
     assert _cli_config("nail", "--disc-window=4").disc_window == 4
     assert _cli_config("nail").kl_weight == lib.kl_weight and _cli_config("nail", "--kl-weight=3").kl_weight == 3.0
+    assert _cli_config("airl").entropy_weight == lib.entropy_weight
+    assert _cli_config("airl", "--entropy-weight=0.1").entropy_weight == 0.1
+    assert _cli_config("airl", "--entropy-weight=auto").entropy_weight is None
+    with pytest.raises(SystemExit):  # argparse's error: a temperature must be positive
+        _cli_config("airl", "--entropy-weight=0")
     with pytest.raises(nj.ConfigError, match="tau: expected a target-network step size"):
         nj.online.train.check_config(_cli_config("airl", "--tau=1.5"))

@@ -49,8 +49,10 @@ def test_prior_tail_reads_a_bce_prior_run_and_its_prior_is_the_floored_formula(t
         assert t["obs"].shape == (64, 4) and t["gain"].shape == (4,) and np.all(np.isfinite(t["gain"]))
         np.testing.assert_allclose(t["z_agent"], (t["obs"].mean(0) - d.obs_mean) / d.obs_std, rtol=1e-4, atol=1e-4)
         assert np.isfinite(np.corrcoef(t["r_agent"], t["true_reward"])[0, 1])
+        assert t["lp_agent"].shape == (64,) and t["lp_expert"].shape == (64,) and np.all(np.isfinite(t["lp_agent"]))
     reward_features.main([str(out), "", "64"])
-    assert "seed 1: r on the agent's rows" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "seed 1: r on the agent's rows" in printed and "log pi~(a|s): median" in printed
     for m in ("prior_tail", "prior_weight", "reward_features", "run_checkpoint"):
         sys.modules.pop(m)
 

@@ -93,6 +93,14 @@ class OnlineConfig:
     # -KL(p^pi || q), which J itself is not in the step-based form (README "Theory, checked exactly"). Reward
     # transfer keeps 1: the frozen reward's own problem is E[r_lb - log pi].
     kl_weight: float = 1.0
+    # AIRL: the temperature alpha on -log pi in the policy step, E[nu_bar - alpha log pi] (1: Corollary AIRLisNAIL's
+    # entropy-regularised problem, whose fixed point is the expert), or None: tuned toward sac.target_entropy as
+    # GAIL's is. AIRL's reward scale is the discriminator's logit scale, so at alpha = 1 that scale is the policy
+    # step's inverse temperature; on Brax ant it kept the policies' entropy at -1.6 to 3.7 where SAC on the true
+    # reward, its alpha tuned, runs at -8 (docs/online.md). alpha != 1 moves the fixed point: at q = p the reward is
+    # log pi_E, for which the soft-optimal policy is pi_E^(1 / alpha) / Z, sharper than the expert for alpha < 1.
+    # Reward transfer trains with the same alpha: the same RL step.
+    entropy_weight: float | None = 1.0
     disc_batch_size: int = 256
     disc_lr: float = 3e-4
     disc_hidden: tuple = (256, 256)
@@ -203,6 +211,15 @@ def check_config(config: OnlineConfig) -> None:
         raise ConfigError(describe("kl_weight", "1 unless algorithm='nail' (the weight on NAIL's KL(pi || pi~); "
                                    f"{config.algorithm} has no pi~ prior in its policy step)", config.kl_weight,
                                    "drop kl_weight or use algorithm='nail'"))
+    if config.entropy_weight != 1.0 and config.algorithm != "airl":
+        raise ConfigError(describe("entropy_weight", "1 unless algorithm='airl' (AIRL's temperature on -log pi; "
+                                   "NAIL weighs its KL(pi || pi~) by kl_weight, GAIL tunes its alpha; this config's "
+                                   f"algorithm is {config.algorithm!r})",
+                                   config.entropy_weight, "drop entropy_weight or use algorithm='airl'"))
+    if config.entropy_weight is None and config.entropy_floor is not None:
+        raise ConfigError(describe("entropy_floor", "None when entropy_weight is None (a tuned alpha already holds "
+                                   "the entropy at sac.target_entropy)", config.entropy_floor,
+                                   "drop entropy_floor, or fix entropy_weight"))
     hyperparameters.check_divides(config.iterations, config.eval_every)
     bce_prior_only = (  # (field, its unset value, that value as the message writes it, what the field does)
         ("prior_feature_floor", None, "None", "it floors that estimator's feature log pi~"),
@@ -300,10 +317,12 @@ def make_program(config: OnlineConfig, env, demos: data_lib.Dataset, transfer: b
                               config.gradient_penalty_weight, config.absorbing, config.prior_feature_floor,
                               config.prior_weight_init, config.prior_weight_min, config.logit_penalty_weight)
     # NAIL and AIRL solve the entropy-regularised problem E[r - log pi] exactly (alpha = 1); GAIL tunes alpha.
-    # NAIL's alpha weighs log pi - log pi~, i.e. KL(pi || pi~), so kl_weight is its alpha.
+    # NAIL's alpha weighs log pi - log pi~, i.e. KL(pi || pi~), so kl_weight is its alpha; AIRL's is entropy_weight.
     alpha = config.sac.fixed_alpha if model.entropy_alpha is None else model.entropy_alpha
     if model.log_prior is not None and not transfer:
         alpha = alpha * config.kl_weight
+    if config.algorithm == "airl":
+        alpha = None if config.entropy_weight is None else alpha * config.entropy_weight
     if config.entropy_floor is not None and alpha is None:
         raise ConfigError(describe("entropy_floor", "None for GAIL, whose alpha is tuned toward sac.target_entropy",
                                    config.entropy_floor, "set sac.target_entropy instead"))
