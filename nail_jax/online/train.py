@@ -97,9 +97,11 @@ class OnlineConfig:
     # entropy-regularised problem, whose fixed point is the expert), or None: tuned toward sac.target_entropy as
     # GAIL's is. AIRL's reward scale is the discriminator's logit scale, so at alpha = 1 that scale is the policy
     # step's inverse temperature; on Brax ant it kept the policies' entropy at -1.6 to 3.7 where SAC on the true
-    # reward, its alpha tuned, runs at -8 (docs/online.md). alpha != 1 moves the fixed point: at q = p the reward is
-    # log pi_E, for which the soft-optimal policy is pi_E^(1 / alpha) / Z, sharper than the expert for alpha < 1.
-    # Reward transfer trains with the same alpha: the same RL step.
+    # reward, its alpha tuned, runs at -8. alpha != 1 moves the fixed point: at q = p the reward is log pi_E, for
+    # which the soft-optimal policy is pi_E^(1 / alpha) / Z, sharper than the expert for alpha < 1. There it did not
+    # help: a lower alpha narrows pi~, the expert's actions grow improbable under it, and -log pi~ in the logits then
+    # separates the classes without nu_bar (tuned, no ant seed walked; docs/online.md). Reward transfer trains with
+    # the same alpha: the same RL step.
     entropy_weight: float | None = 1.0
     disc_batch_size: int = 256
     disc_lr: float = 3e-4
