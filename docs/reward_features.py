@@ -66,8 +66,7 @@ def seed_terms(run, rows: int = 65536) -> list[dict]:
     mean, std = d.obs_mean, d.obs_std
 
     def log_pi_tilde(c, samples):
-        return distributions.log_prob_from_pre_tanh(distributions.pre_tanh(samples.action),
-                                                    *policy.apply(c.pi_tilde_params, samples.obs))
+        return distributions.log_prob(samples.action, *policy.apply(c.pi_tilde_params, samples.obs))
 
     def one_seed(c, key):
         b, mask = replay.recent(c.sac.buffer, rows)
