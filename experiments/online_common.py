@@ -67,10 +67,15 @@ def build_parser(algorithm: str, doc: str) -> argparse.ArgumentParser:
                             "w learned from --prior-weight-init (bce-prior; w = 1 is AIRL's discriminator)"
                        if algorithm == "nail"
                        else "bce: GAIL's JS discriminator; kliep: the f-GAN reverse-KL discriminator")
-    if algorithm == "nail":
+    if algorithm in ("nail", "airl"):
         p.add_argument("--prior-feature-floor", type=float, default=None,
                        help="with --estimator=bce-prior: floor the classifier's feature log pi~(a|s) at this many "
-                            "nats (default: no floor), bounding the heavy-tailed gradient on its weight")
+                            "nats (default: no floor), bounding the heavy-tailed gradient on its weight"
+                       if algorithm == "nail" else
+                       "floor log pi~(a|s) in the discriminator's logits nu_bar - log pi~ at this many nats "
+                       "(default: no floor), so that beyond it nu_bar, not -log pi~, must separate the expert's "
+                       "actions from the agent's (see docs/online.md)")
+    if algorithm == "nail":
         p.add_argument("--prior-weight-init", type=float, default=_ONLINE.prior_weight_init,
                        help="with --estimator=bce-prior: the weight w on -log pi~ at the start (0: plain BCE logits; "
                             "1: AIRL's discriminator, so that the run starts as AIRL's); w is learned from there")

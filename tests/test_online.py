@@ -206,6 +206,35 @@ def test_kl_weight_weighs_nails_prior_term_and_transfer_keeps_the_frozen_rewards
             online.make_train(tiny_config(algorithm, kl_weight=2.0), env, demos)
 
 
+def test_airl_floor_on_log_pi_tilde_enters_its_logits_only(pointmass):
+    """prior_feature_floor for AIRL: the logits become nu_bar - max(log pi~, floor), so the loss is BCE on those and
+    differs from the unfloored one exactly when some log pi~ lies below the floor; the reward SAC trains on stays
+    nu_bar; a floored run trains to finite values; GAIL refuses the floor (it has no pi~ in its logits)."""
+    env, demos = pointmass
+    kw = dict(iterations=2, eval_every=2, policy_steps=3, disc_steps=2)
+    plain = online.make_program(tiny_config("airl", **kw), env, demos)
+    floored = online.make_program(tiny_config("airl", prior_feature_floor=-1.0, **kw), env, demos).reward_model
+    key = jax.random.key(0)
+    carry, _ = plain.init(key, plain.data)
+    nu, pi_tilde = carry.disc_params, carry.pi_tilde_params
+    t = demos.transitions
+    e = Samples(t.obs[:64], t.action[:64], t.next_obs[:64], jnp.asarray(t.terminated[:64]))
+    a = e._replace(action=jnp.clip(e.action[::-1] + 0.3, -1.0, 1.0))
+    lp_e, lp_a = (nj.distributions.log_prob(b.action, *plain.algorithm.policy.apply(pi_tilde, b.obs)) for b in (e, a))
+    assert np.any(np.concatenate([lp_e, lp_a]) < -1.0) and np.any(np.concatenate([lp_e, lp_a]) > -1.0)
+    nu_e, nu_a = plain.reward_model.reward(nu, e, pi_tilde), plain.reward_model.reward(nu, a, pi_tilde)
+    for model, floor in ((plain.reward_model, -np.inf), (floored, -1.0)):
+        expected = nj.losses.bce_discriminator_loss(nu_e - np.maximum(lp_e, floor), nu_a - np.maximum(lp_a, floor))
+        np.testing.assert_allclose(model.loss(nu, e, a, pi_tilde, key)[0], expected, rtol=1e-5)
+        np.testing.assert_array_equal(model.reward(nu, a, pi_tilde), nu_a)
+    assert abs(float(floored.loss(nu, e, a, pi_tilde, key)[0] - plain.reward_model.loss(nu, e, a, pi_tilde, key)[0])) > 1e-3
+    c, m = jax.jit(online.make_train(tiny_config("airl", prior_feature_floor=-1.0, **kw), env, demos))(key)
+    _assert_finite(c, m)
+    with pytest.raises(nj.ConfigError, match="prior_feature_floor: expected None unless estimator='bce-prior' or "
+                                             "algorithm='airl'"):
+        online.make_train(tiny_config("gail", prior_feature_floor=-1.0, **kw), env, demos)
+
+
 def test_airl_entropy_weight_fixes_or_tunes_its_alpha_in_training_and_transfer(pointmass):
     """entropy_weight is AIRL's alpha on -log pi: None tunes it (SAC moves it off its initial 1 after a step), a number
     fixes it, in reward transfer too (the same RL step); NAIL and GAIL refuse it, and a tuned alpha refuses an
@@ -522,6 +551,8 @@ def test_online_cli_passes_sac_flags_keeps_library_defaults_and_refuses_a_bad_ta
     assert _cli_config("airl").entropy_weight == lib.entropy_weight
     assert _cli_config("airl", "--entropy-weight=0.1").entropy_weight == 0.1
     assert _cli_config("airl", "--entropy-weight=auto").entropy_weight is None
+    assert _cli_config("airl").prior_feature_floor is None
+    assert _cli_config("airl", "--prior-feature-floor=-10").prior_feature_floor == -10.0
     with pytest.raises(SystemExit):  # argparse's error: a temperature must be positive
         _cli_config("airl", "--entropy-weight=0")
     with pytest.raises(nj.ConfigError, match="tau: expected a target-network step size"):

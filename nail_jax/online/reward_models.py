@@ -9,6 +9,7 @@ adds -alpha log pi itself (or -alpha (log pi - log pi~) when the model has a pri
   nail / kliep  nu(o) ~ log p~/q (Eq. fgan_rkl_objective)       r = -nu(o), prior pi~        alpha = 1
   nail / bce-prior  D(o) = nu(o) - w f(log pi~(a|s)), w learned   r = nu(o), prior log pi~ - w f   alpha = 1
   airl          logits nu_bar(o) - log pi~(a|s) (Eq. airl_disc)  r = nu_bar(o) (~ r_lb)       alpha = 1
+                (optionally nu_bar(o) - max(log pi~, floor))
   gail / bce    D(o), JS-GAN (Eq. GAN)                           r = -log(1 - sigmoid D)     alpha tuned
   gail / kliep  nu(o), f-GAN reverse KL                          r = -1 - nu(o)              alpha tuned
 
@@ -104,7 +105,8 @@ def make_reward_model(algorithm: str, estimator: str, observation: Observation, 
     with the expert statistics (obs_mean, obs_std [S]); pi~ sees raw states, as the policy does. With
     `absorbing`, states carry DAC's indicator (nail_jax.rl.absorbing) and log pi~ is 0 at the absorbing
     state, whose one action is chosen with probability 1 (in AIRL's logits and NAIL's r_lb alike). The bce-prior
-    estimator's feature is log pi~ floored at `prior_feature_floor` nats (None: not floored), its weight w starts at
+    estimator's feature, and AIRL's log pi~ in its logits, is log pi~ floored at `prior_feature_floor` nats (None: not
+    floored; see OnlineConfig); the estimator's weight w starts at
     `prior_weight_init` (0: plain BCE; 1: AIRL's logits nu - log pi~) and is kept at or above `prior_weight_min`
     (None: unbounded) by `project`. `logit_penalty_weight` adds `losses.logit_penalty` of the logits the estimator's
     objective sees (AIRL's nu_bar - log pi~, KLIEP's nu) to its loss."""

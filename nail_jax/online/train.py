@@ -116,6 +116,12 @@ class OnlineConfig:
     # gives the expert's actions log pi~ of -46 to -2e5: gradients on w so heavy-tailed that Adam moves it by a
     # few percent of its learning rate per step (docs/online.md). Any function of (s, a) may be moved between the
     # reward and the policy step's prior (Lemma Q_relations), so the floor changes the estimator only.
+    # AIRL: its logits become nu_bar - max(log pi~, floor). Once pi~ is narrow, -log pi~ alone separates the expert's
+    # improbable actions from the agent's, the BCE saturates, and nu_bar is no longer trained to rank them (on Brax
+    # ant the expert's nu_bar then fell below the agent's); floored, the separation beyond -floor nats must come from
+    # nu_bar. At q = p the reward is max(log pi_E, floor), whose soft-optimal policy is max(pi_E, e^floor) / Z: the
+    # expert with at most e^floor of density added anywhere (on ant's [-1, 1]^8 and a floor of -10, under 1.2% of
+    # the mass).
     prior_feature_floor: float | None = None
     # The bce-prior estimator's weight w at initialisation: 0 starts from plain BCE logits, 1 from AIRL's
     # discriminator nu - log pi~ (Corollary AIRLisNAIL), whose policy step then starts as AIRL's (prior log pi~ -
@@ -223,15 +229,16 @@ def check_config(config: OnlineConfig) -> None:
                                    "the entropy at sac.target_entropy)", config.entropy_floor,
                                    "drop entropy_floor, or fix entropy_weight"))
     hyperparameters.check_divides(config.iterations, config.eval_every)
-    bce_prior_only = (  # (field, its unset value, that value as the message writes it, what the field does)
-        ("prior_feature_floor", None, "None", "it floors that estimator's feature log pi~"),
-        ("prior_weight_init", 0.0, "0", "the initial weight of that estimator's feature log pi~"),
-        ("prior_weight_min", None, "None", "the lower bound on that estimator's weight on -log pi~"))
-    for name, unset, unset_text, role in bce_prior_only:
+    bce_prior_only = (  # (field, its unset value, that value as the message writes it, what the field does, AIRL too)
+        ("prior_feature_floor", None, "None", "it floors that estimator's feature log pi~, or AIRL's", True),
+        ("prior_weight_init", 0.0, "0", "the initial weight of that estimator's feature log pi~", False),
+        ("prior_weight_min", None, "None", "the lower bound on that estimator's weight on -log pi~", False))
+    for name, unset, unset_text, role, airl_too in bce_prior_only:
         value = getattr(config, name)
-        if value != unset and config.estimator != "bce-prior":
-            raise ConfigError(describe(name, f"{unset_text} unless estimator='bce-prior' ({role})", value,
-                                       f"drop {name} or use estimator='bce-prior'"))
+        if value != unset and config.estimator != "bce-prior" and not (airl_too and config.algorithm == "airl"):
+            where = "estimator='bce-prior' or algorithm='airl'" if airl_too else "estimator='bce-prior'"
+            raise ConfigError(describe(name, f"{unset_text} unless {where} ({role})", value,
+                                       f"drop {name} or use {where.replace(' or ', ', or ')}"))
     if config.prior_weight_min is not None and config.prior_weight_init < config.prior_weight_min:
         raise ConfigError(describe("prior_weight_init", f">= prior_weight_min = {config.prior_weight_min} (w starts "
                                    "inside its bound)", config.prior_weight_init,
