@@ -121,7 +121,8 @@ class OnlineConfig:
     # ant the expert's nu_bar then fell below the agent's); floored, the separation beyond -floor nats must come from
     # nu_bar. At q = p the reward is max(log pi_E, floor), whose soft-optimal policy is max(pi_E, e^floor) / Z: the
     # expert with at most e^floor of density added anywhere (on ant's [-1, 1]^8 and a floor of -10, under 1.2% of
-    # the mass).
+    # the mass). On ant at -10 it kept the expert's reward above the agent's on every seed, but did not raise the
+    # score (docs/online.md).
     prior_feature_floor: float | None = None
     # The bce-prior estimator's weight w at initialisation: 0 starts from plain BCE logits, 1 from AIRL's
     # discriminator nu - log pi~ (Corollary AIRLisNAIL), whose policy step then starts as AIRL's (prior log pi~ -
