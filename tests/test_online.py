@@ -227,7 +227,8 @@ def test_airl_floor_on_log_pi_tilde_enters_its_logits_only(pointmass):
         expected = nj.losses.bce_discriminator_loss(nu_e - np.maximum(lp_e, floor), nu_a - np.maximum(lp_a, floor))
         np.testing.assert_allclose(model.loss(nu, e, a, pi_tilde, key)[0], expected, rtol=1e-5)
         np.testing.assert_array_equal(model.reward(nu, a, pi_tilde), nu_a)
-    assert abs(float(floored.loss(nu, e, a, pi_tilde, key)[0] - plain.reward_model.loss(nu, e, a, pi_tilde, key)[0])) > 1e-3
+    losses = [float(model.loss(nu, e, a, pi_tilde, key)[0]) for model in (plain.reward_model, floored)]
+    assert abs(losses[1] - losses[0]) > 1e-3
     c, m = jax.jit(online.make_train(tiny_config("airl", prior_feature_floor=-1.0, **kw), env, demos))(key)
     _assert_finite(c, m)
     with pytest.raises(nj.ConfigError, match="prior_feature_floor: expected None unless estimator='bce-prior' or "
