@@ -223,11 +223,12 @@ def test_airl_floor_on_log_pi_tilde_enters_its_logits_only(pointmass):
     lp_e, lp_a = (nj.distributions.log_prob(b.action, *plain.algorithm.policy.apply(pi_tilde, b.obs)) for b in (e, a))
     assert np.any(np.concatenate([lp_e, lp_a]) < -1.0) and np.any(np.concatenate([lp_e, lp_a]) > -1.0)
     nu_e, nu_a = plain.reward_model.reward(nu, e, pi_tilde), plain.reward_model.reward(nu, a, pi_tilde)
+    losses = []
     for model, floor in ((plain.reward_model, -np.inf), (floored, -1.0)):
         expected = nj.losses.bce_discriminator_loss(nu_e - np.maximum(lp_e, floor), nu_a - np.maximum(lp_a, floor))
-        np.testing.assert_allclose(model.loss(nu, e, a, pi_tilde, key)[0], expected, rtol=1e-5)
+        losses.append(float(model.loss(nu, e, a, pi_tilde, key)[0]))
+        np.testing.assert_allclose(losses[-1], expected, rtol=1e-5)
         np.testing.assert_array_equal(model.reward(nu, a, pi_tilde), nu_a)
-    losses = [float(model.loss(nu, e, a, pi_tilde, key)[0]) for model in (plain.reward_model, floored)]
     assert abs(losses[1] - losses[0]) > 1e-3
     c, m = jax.jit(online.make_train(tiny_config("airl", prior_feature_floor=-1.0, **kw), env, demos))(key)
     _assert_finite(c, m)

@@ -230,11 +230,11 @@ def check_config(config: OnlineConfig) -> None:
                                    "the entropy at sac.target_entropy)", config.entropy_floor,
                                    "drop entropy_floor, or fix entropy_weight"))
     hyperparameters.check_divides(config.iterations, config.eval_every)
-    bce_prior_only = (  # (field, its unset value, that value as the message writes it, what the field does, AIRL too)
+    prior_fields = (  # (field, its unset value, that value as the message writes it, what the field does, AIRL too)
         ("prior_feature_floor", None, "None", "it floors that estimator's feature log pi~, or AIRL's", True),
         ("prior_weight_init", 0.0, "0", "the initial weight of that estimator's feature log pi~", False),
         ("prior_weight_min", None, "None", "the lower bound on that estimator's weight on -log pi~", False))
-    for name, unset, unset_text, role, airl_too in bce_prior_only:
+    for name, unset, unset_text, role, airl_too in prior_fields:
         value = getattr(config, name)
         if value != unset and config.estimator != "bce-prior" and not (airl_too and config.algorithm == "airl"):
             where = "estimator='bce-prior' or algorithm='airl'" if airl_too else "estimator='bce-prior'"
