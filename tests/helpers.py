@@ -24,8 +24,8 @@ def synthetic_dataset(num_traj=6, T=20, obs_dim=4, act_dim=2, seed=0, env="point
 
 
 def jit_long_run(fun, **kwargs):
-    """`jax.jit` at XLA's full backend optimisation, for the tests whose program runs for seconds (learning
-    runs, MJX rollouts). conftest compiles everything else at level 0, which suits programs that run for
+    """`jax.jit` at XLA's full backend optimisation, for the tests whose program runs for seconds (the
+    learning runs). conftest compiles everything else at level 0, which suits programs that run for
     milliseconds but made, e.g., the online NAIL learning test's program run 45 s instead of 11 s."""
     return jax.jit(fun, compiler_options={"xla_backend_optimization_level": 2}, **kwargs)
 

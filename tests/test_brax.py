@@ -7,7 +7,6 @@ import pytest
 
 import nail_jax as nj
 from nail_jax import experts
-from tests.helpers import jit_long_run
 
 
 @pytest.mark.slow
@@ -28,6 +27,8 @@ def test_brax_hopper_demos_and_onail_evaluation():
         bc=nj.BCConfig(hidden=(16, 16), batch_size=16, max_steps=20, eval_interval_steps=10),
         iterations=2, eval_every=1, eval_episodes=2, episode_length=40,
         deferred_eval=True)  # one MJX rollout in the program instead of two (init's and chunk's): half the compile
-    _, m = jit_long_run(nj.make_train(cfg, ds, env))(jax.random.key(0))
+    # conftest's level-0 compile: this MJX program runs for about a second, and compiling it at full optimisation
+    # (tests.helpers.jit_long_run) took 18.4 s against 13.6 s for the whole test alone on 2 cores
+    _, m = jax.jit(nj.make_train(cfg, ds, env))(jax.random.key(0))
     assert m.stochastic_return.shape == (3,)
     assert np.all(np.isfinite(m.stochastic_return)) and np.all(np.isfinite(m.deterministic_return))

@@ -187,7 +187,9 @@ def test_offline_benchmark_and_roofline_tiny_modes_write_their_tables(tmp_path, 
     from benchmarks.roofline import analytic_flops, floor_bytes, main as roofline, xla_flops
 
     out = tmp_path / "bench.json"
-    main(["--tiny", "--algorithms", "onail", "--seeds", "1", "2", "--out", str(out)])
+    # one sweep in bf16 with a float32 variant: both dtypes' rows for the roofline below, from one set of compiles
+    main(["--tiny", "--algorithms", "onail", "--compute-dtype", "bfloat16", "--variant-dtypes", "float32",
+          "--out", str(out)])
     saved = json.loads(out.read_text())
     modes = {(r["algorithm"], r["seeds"], r["mode"]) for r in saved["rows"]}
     assert ("onail", 2, "fused") in modes and ("onail", 2, "loop") in modes and ("onail", 2, "sequential") in modes
@@ -196,10 +198,10 @@ def test_offline_benchmark_and_roofline_tiny_modes_write_their_tables(tmp_path, 
     assert saved["xla_flags"] == os.environ.get("XLA_FLAGS", "")  # which XLA flags the rates were measured under
     assert "seed-updates/s" in capsys.readouterr().out
     # --compute-dtype sets the sweep's dtype, and the variants that name no dtype of their own keep it
-    bf = main(["--tiny", "--algorithms", "onail", "--seeds", "1", "--variant-precisions", "--variant-dtypes",
-               "--compute-dtype", "bfloat16", "--out", str(tmp_path / "bf16.json")])
-    assert {(r["mode"], r["compute_dtype"]) for r in bf["rows"]} == {
-        (m, "bfloat16") for m in ("fused", "loop", "sequential", "fused unroll=2")}
+    assert {(r["seeds"], r["mode"], r["compute_dtype"]) for r in saved["rows"]} == {
+        *((s, m, "bfloat16") for s in (1, 2) for m in ("fused", "loop", "sequential")),
+        *((2, m, "bfloat16") for m in ("fused precision=tensorfloat32", "fused unroll=2")),
+        (2, "fused dtype=float32", "float32")}
 
     r = roofline(["--tiny", "--throughput", str(out), "--out", str(tmp_path / "roofline.json")])
     assert all(row["tflops"] > 0 for row in r["matmul"]) and r["achieved"]

@@ -136,6 +136,7 @@ def test_vmapped_seeds_equal_seeds_run_alone(pointmass):
     np.testing.assert_allclose(flat(carry1.disc_params), seed1(carry.disc_params), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(flat(carry1.sac.policy_params), seed1(carry.sac.policy_params), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(m1.stochastic_return, m.stochastic_return[1], rtol=1e-4, atol=1e-3)
+    assert np.all(np.isnan(np.asarray(m.prior_weight)))  # w is bce-prior's alone; the other estimators log NaN
 
 
 def test_planted_diverging_seed_is_frozen_and_others_continue(pointmass):
@@ -320,8 +321,7 @@ def test_bce_prior_estimator_is_plain_nail_at_w_0_and_airl_at_w_1(pointmass):
     _assert_finite(carry, m)
     w = np.asarray(m.prior_weight)
     assert np.isnan(w[0]) and np.all(w[1:] != 0.0) and float(carry.disc_params["w"]) == w[-1]
-    assert np.all(np.isnan(np.asarray(jax.jit(online.make_train(tiny_config("nail", **kw), env, demos))(key)[1]
-                                      .prior_weight)))
+    # (the other estimators log w as NaN: test_vmapped_seeds_equal_seeds_run_alone's plain NAIL run checks it)
 
 
 def test_nail_policy_step_prior_is_exact_where_tanh_rounds_to_the_bound(pointmass):
